@@ -1,0 +1,163 @@
+"""`oawam` command line: demos | expert | vq | cache | train | eval | tables | report | bench.
+
+Each subcommand is a thin wrapper over one library function (imported lazily so
+`oawam --help` stays fast); the notebooks call the same functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .config import PRESETS, SUITES, VARIANTS, get_config
+
+
+def _ints(s: str | None) -> list[int] | None:
+    return None if s is None else [int(x) for x in s.split(",") if x != ""]
+
+
+def _cmd_demos(a: argparse.Namespace) -> None:
+    from .sim.demos import generate_suite
+
+    cfg = get_config(a.preset)
+    generate_suite(cfg, a.suite, per_task=a.per_task or cfg.demos_per_task, tasks=_ints(a.tasks),
+                   out_dir=Path(a.out) if a.out else None, seed=a.seed)
+
+
+def _cmd_expert(a: argparse.Namespace) -> None:
+    from .sim.expert import success_table
+
+    success_table(get_config(a.preset), suites=a.suite, n_seeds=a.seeds, tasks=_ints(a.tasks), out_csv=Path(a.out))
+
+
+def _cmd_vq(a: argparse.Namespace) -> None:
+    from .vq import train_vq
+
+    train_vq(get_config(a.preset), out=Path(a.out) if a.out else None)
+
+
+def _cmd_cache(a: argparse.Namespace) -> None:
+    from .dataset import build_cache
+
+    build_cache(get_config(a.preset))
+
+
+def _cmd_train(a: argparse.Namespace) -> None:
+    from .train import train
+
+    cfg = get_config(a.preset, stage=a.stage)
+    train(cfg, variant_name=a.variant, steps=a.steps, out_dir=Path(a.out) if a.out else None,
+          init=Path(a.init) if a.init else None, resume=a.resume)
+
+
+def _cmd_eval(a: argparse.Namespace) -> None:
+    from .evaluate import evaluate
+
+    evaluate(Path(a.checkpoint), suite=a.suite, axis=a.axis, levels=_ints(a.levels), episodes=a.episodes,
+             seeds=_ints(a.seeds) or [0], tasks=_ints(a.tasks), workers=a.workers, out_csv=Path(a.out),
+             video=a.video)
+
+
+def _cmd_tables(a: argparse.Namespace) -> None:
+    from .tables import write_tables
+
+    write_tables(results=Path(a.results), out_dir=Path(a.out))
+
+
+def _cmd_report(a: argparse.Namespace) -> None:
+    from .report import main_job
+
+    main_job(preset=a.preset, from_scratch=a.from_scratch)
+
+
+def _cmd_bench(a: argparse.Namespace) -> None:
+    import runpy
+
+    runpy.run_path(str(Path(__file__).resolve().parent.parent / "bench" / f"bench_{a.name}.py"), run_name="__main__")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="oawam", description="OA-WAM lite: demos, training, evaluation, tables.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    def preset(sp):
+        sp.add_argument("--preset", default="lite", choices=sorted(PRESETS))
+
+    s = sub.add_parser("demos", help="write scripted-expert demonstrations in LIBERO's hdf5 layout")
+    preset(s)
+    s.add_argument("--suite", required=True, choices=SUITES)
+    s.add_argument("--per-task", type=int, default=None)
+    s.add_argument("--tasks", default=None, help="comma-separated task ids (default: the preset's first k)")
+    s.add_argument("--out", default=None)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=_cmd_demos)
+
+    s = sub.add_parser("expert", help="the scripted expert's per-task success table (tasks x seeds)")
+    preset(s)
+    s.add_argument("--suite", nargs="+", default=list(SUITES), choices=SUITES)
+    s.add_argument("--seeds", type=int, default=20)
+    s.add_argument("--tasks", default=None)
+    s.add_argument("--out", default="data/results/expert_success.csv")
+    s.set_defaults(fn=_cmd_expert)
+
+    s = sub.add_parser("vq", help="train the lite image tokenizer (VQ-VAE) on the kit's frames")
+    preset(s)
+    s.add_argument("--out", default=None)
+    s.set_defaults(fn=_cmd_vq)
+
+    s = sub.add_parser("cache", help="run frozen perception once over the demos and cache slots + VQ codes")
+    preset(s)
+    s.set_defaults(fn=_cmd_cache)
+
+    s = sub.add_parser("train", help="train one stage of one variant")
+    preset(s)
+    s.add_argument("--stage", type=int, choices=(0, 1, 2), required=True)
+    s.add_argument("--variant", default="V0", choices=sorted(VARIANTS))
+    s.add_argument("--steps", type=int, default=None, help="override the preset's step count for this stage")
+    s.add_argument("--init", default=None, help="checkpoint of the previous stage to start from")
+    s.add_argument("--resume", action="store_true", help="resume this stage from its last checkpoint")
+    s.add_argument("--out", default=None)
+    s.set_defaults(fn=_cmd_train)
+
+    s = sub.add_parser("eval", help="closed-loop rollouts on LIBERO (fixed init states) and perturbation axes")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--suite", default="libero_object", choices=SUITES)
+    s.add_argument("--axis", default="none")
+    s.add_argument("--levels", default=None)
+    s.add_argument("--episodes", type=int, default=10)
+    s.add_argument("--seeds", default="0")
+    s.add_argument("--tasks", default=None)
+    s.add_argument("--workers", type=int, default=1)
+    s.add_argument("--out", default="data/results/eval.csv")
+    s.add_argument("--video", default=None, help="write one rollout video (gif/mp4) here")
+    s.set_defaults(fn=_cmd_eval)
+
+    s = sub.add_parser("tables", help="result CSVs -> tables and plots next to the paper's")
+    s.add_argument("--results", default="data/results")
+    s.add_argument("--out", default="reports/lite")
+    s.set_defaults(fn=_cmd_tables)
+
+    s = sub.add_parser("report", help="the main job: every table and plot into reports/<preset>/")
+    preset(s)
+    s.add_argument("--from-scratch", action="store_true", help="rebuild demos, tokenizer, training and eval first")
+    s.set_defaults(fn=_cmd_report)
+
+    s = sub.add_parser("bench", help="run one benchmark from bench/ (env, oa, train, latency)")
+    s.add_argument("name")
+    s.set_defaults(fn=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.fn(args)
+    except (ValueError, FileNotFoundError) as e:  # bad input: one clear line, no traceback
+        print(f"oawam {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

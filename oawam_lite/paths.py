@@ -24,8 +24,13 @@ def cache_dir(preset: str) -> Path:
 
 
 def checkpoints_dir() -> Path:
-    """Shipped and freshly trained checkpoints."""
+    """Where training writes checkpoints (under data_dir(), so tests can redirect it)."""
     return data_dir() / "checkpoints"
+
+
+def shipped_checkpoints_dir() -> Path:
+    """The small lite checkpoints committed with the kit (always the repo's own `data/checkpoints`)."""
+    return REPO / "data" / "checkpoints"
 
 
 def paper_tables_dir() -> Path:

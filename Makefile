@@ -1,0 +1,20 @@
+# Two commands a user needs (README quick start): `make report` and `make test`.
+.PHONY: setup test report report-from-scratch lint
+
+setup:
+	@bash scripts/setup.sh
+
+## The tests: pytest on tests/ and every notebook in reduced mode (nbval), as CI runs them.
+test: setup
+	@bash scripts/test.sh
+
+## The main job on the lite config: tables, plots and executed notebooks into reports/lite/.
+report: setup
+	@MUJOCO_GL=egl PYOPENGL_PLATFORM=egl .venv/bin/oawam report --preset lite
+
+## Rebuild everything from scratch (demos, tokenizer, training, evaluation), then the report.
+report-from-scratch: setup
+	@MUJOCO_GL=egl PYOPENGL_PLATFORM=egl .venv/bin/oawam report --preset lite --from-scratch
+
+lint: setup
+	@.venv/bin/ruff check oawam_lite tests bench

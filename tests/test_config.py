@@ -1,0 +1,69 @@
+"""Presets: the paper's dimensions, validation, did-you-mean, variants, the env-var reduced mode."""
+
+import dataclasses
+
+import pytest
+
+from oawam_lite.config import PRESETS, get_config, preset_from_env, variant
+from oawam_lite.vocab import TokenType, vocab_layout
+
+
+def test_paper_dimensions():
+    c = get_config("paper")
+    assert (c.n_layers, c.hidden, c.n_heads, c.ffn, c.vocab_size) == (32, 4096, 32, 11008, 65536)
+    assert (c.n_max, c.n_slots, c.history, c.chunk) == (16, 17, 4, 16)
+    assert (c.slot_dim, c.raw_dim, c.addr_in_dim, c.n_codes, c.vq_codebook) == (320, 540, 512, 256, 8192)
+
+
+def test_unknown_preset_suggests_closest():
+    with pytest.raises(ValueError, match="Did you mean 'lite'"):
+        get_config("lit")
+
+
+def test_unknown_field_and_bad_values_name_the_field():
+    with pytest.raises(ValueError, match="hiden"):
+        get_config("lite", hiden=3)
+    with pytest.raises(ValueError, match="'n_heads'"):
+        get_config("lite", n_heads=5)
+    with pytest.raises(ValueError, match="'stage'"):
+        get_config("lite", stage=3)
+    with pytest.raises(ValueError, match="'suites'"):
+        get_config("lite", suites=("libero_99",))
+    with pytest.raises(ValueError, match="'addr_dim'"):
+        get_config("debug", addr_dim=64)
+
+
+def test_presets_are_frozen_and_variants_derive():
+    c = get_config("lite")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.hidden = 1
+    assert variant(c, "V1").key_mask is False and variant(c, "V1").reset_hook is True
+    assert variant(c, "V2").key_mask is False and variant(c, "V2").reset_hook is False
+    assert variant(c, "V3").key_mask is True and variant(c, "V3").reset_hook is False
+    assert variant(c, "holistic").use_slots is False
+    assert c.key_mask and c.reset_hook  # the preset itself is untouched
+    with pytest.raises(ValueError, match="Did you mean 'V1'"):
+        variant(c, "V11")
+
+
+def test_preset_from_env(monkeypatch):
+    monkeypatch.setenv("OAWAM_PRESET", "debug")
+    assert preset_from_env() == "debug"
+    monkeypatch.setenv("OAWAM_PRESET", "papr")
+    with pytest.raises(ValueError, match="paper"):
+        preset_from_env()
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_vocab_ranges_do_not_overlap(name):
+    v = vocab_layout(get_config(name))
+    ranges = [range(0, 3), v.vq_range, v.text_range, v.state_range, v.action_range, range(v.slot, v.act_q + 1)]
+    ids = [i for r in ranges for i in r]
+    assert len(ids) == len(set(ids)), "token ranges overlap"
+    assert max(ids) < v.size
+    assert len(TokenType) == 6
+
+
+def test_paper_vocab_uses_chameleon_vq_range():
+    v = vocab_layout(get_config("paper"))
+    assert (v.vq_range.start, v.vq_range.stop - 1, v.size) == (3, 8194, 65536)

@@ -48,3 +48,12 @@ def oawam_row(name: str) -> pd.Series:
     if rows.empty:
         raise ValueError(f"paper table '{name}' has no OA-WAM row")
     return rows.iloc[0]
+
+
+def markdown_table(df: pd.DataFrame) -> str:
+    """A DataFrame as a GitHub markdown table (no extra dependency); empty cells stay empty."""
+    cols = [str(c) for c in df.columns]
+    rows = [["" if pd.isna(v) else str(v) for v in r] for r in df.itertuples(index=False)]
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)

@@ -7,8 +7,18 @@ import torch
 
 import oawam_lite.sequence as seq
 from oawam_lite.config import get_config, variant
-from oawam_lite.sequence import (ACTION, QUERY, WORLD, build_sequence, discretize, make_attn_mask, position_ids,
-                                 scatter_slots, sequence_layout, undiscretize)
+from oawam_lite.sequence import (
+    ACTION,
+    QUERY,
+    WORLD,
+    build_sequence,
+    discretize,
+    make_attn_mask,
+    position_ids,
+    scatter_slots,
+    sequence_layout,
+    undiscretize,
+)
 from oawam_lite.vocab import TokenType, vocab_layout
 
 

@@ -1,0 +1,86 @@
+"""LiberoEnv: the obs contract of docs/interfaces.md on a real LIBERO task, bad input, memory."""
+
+import numpy as np
+import pytest
+
+from oawam_lite.config import get_config
+
+
+def test_unknown_suite_and_task_list_valid_ones():
+    from oawam_lite.sim.env import resolve_task
+
+    with pytest.raises(ValueError, match=r"unknown suite 'libero_obj'.*libero_object"):
+        resolve_task("libero_obj", 0)
+    with pytest.raises(ValueError, match=r"out of range.*0\.\.9"):
+        resolve_task("libero_object", 12)
+    with pytest.raises(ValueError, match=r"unknown task 'pick the soup'.*Valid"):
+        resolve_task("libero_object", "pick the soup")
+    assert resolve_task("libero_object", 0)[1] == "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+
+
+@pytest.mark.sim
+def test_obs_contract_reset_step_close():
+    from oawam_lite.sim.env import LiberoEnv
+
+    cfg = get_config("debug")
+    env = LiberoEnv("libero_object", 0, cfg)
+    try:
+        obs = env.reset(seed=0)
+        c = cfg.camera_size
+        assert obs["agentview_rgb"].shape == (c, c, 3) and obs["agentview_rgb"].dtype == np.uint8
+        assert obs["eye_in_hand_rgb"].shape == (c, c, 3)
+        assert obs["seg"].shape == (c, c) and obs["seg"].dtype == np.int32
+        assert obs["seg_names"][0] == "background" and obs["seg"].max() < len(obs["seg_names"])
+        assert obs["state"].shape == (7,) and obs["instruction"].startswith("pick")
+        assert obs["success"] is False
+        # the target object is visible in the agentview and its mask sits where its pose projects
+        ids = set(np.unique(obs["seg"]).tolist())
+        assert obs["seg_names"].index("alphabet_soup_1") in ids and obs["seg_names"].index("basket_1") in ids
+        q = obs["object_poses"]["alphabet_soup_1"]
+        assert q.shape == (7,) and abs(np.linalg.norm(q[3:]) - 1) < 1e-6
+        # images are upright: the floor (bottom rows) is nearer the camera than the robot (top rows)
+        robot_id = obs["seg_names"].index("PandaGripper0")
+        rows = np.nonzero(obs["seg"] == robot_id)[0]
+        assert rows.size == 0 or rows.mean() < c * 0.6
+        # a sampled reset is reproducible by seed and differs across seeds
+        def xy(o):
+            return np.stack([p[:2] for p in o["object_poses"].values()])
+
+        p0, p1, p2 = xy(env.reset(seed=3)), xy(env.reset(seed=3)), xy(env.reset(seed=4))
+        np.testing.assert_allclose(p0, p1)
+        assert np.abs(p0 - p2).max() > 1e-3
+        # fixed init state
+        obs = env.reset(init_state=0)
+        z0 = obs["state"][2]
+        for _ in range(5):
+            obs, r, done, info = env.step(np.array([0, 0, 1, 0, 0, 0, -1.0]))
+        assert obs["state"][2] > z0 + 0.01 and "success" in info
+        with pytest.raises(ValueError, match="7 entries"):
+            env.step(np.zeros(6))
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_100_resets_grow_memory_less_than_100mb():
+    import resource
+
+    from oawam_lite.sim.env import LiberoEnv
+
+    def rss_mb():
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmRSS"))
+
+    env = LiberoEnv("libero_object", 0, get_config("debug"))
+    try:
+        for s in range(5):
+            env.reset(seed=s)
+        before = rss_mb()
+        for s in range(100):
+            env.reset(seed=s)
+        grown = rss_mb() - before
+        assert grown < 100, f"100 resets grew RSS by {grown:.0f} MB"
+    finally:
+        env.close()
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss > 0

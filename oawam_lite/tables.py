@@ -1,0 +1,782 @@
+"""Result CSVs -> the paper's tables and figures, measured by the kit (paper §4 Tables 1-2, A1-A4, App. I).
+
+:func:`write_tables` reads only the result files under `data/results/` that the kit's own runs wrote
+(`oawam eval`, `swap_binding`, `diagnostics`, `bench/bench_latency.py`) and renders, each next to the
+paper's numbers (`oawam_lite.paper.paper_table`, always labelled as the paper's):
+
+- Table 1: in-distribution success per LIBERO suite;
+- Table 2: success on the seven perturbation axes, Geo Avg (camera, robot, layout) and Avg;
+- A1 (with V3): the 2x2 key-mask x reset-hook factorial V0-V3;
+- A2: swap binding for V0, V1, the mean-pool head and the holistic baseline, with its spread;
+- A3 world head, A4 distractor-consistency loss;
+- diagnostics: target attention mass, swap binding, permutation KL, action L2, insertion drift, and the
+  perception / policy failure split;
+- latency per action chunk beside the paper's A100 table;
+- plots: radar over the seven axes, success vs camera level (V0, V1), role-query attention over slot types,
+  top-down end-effector trajectories under a swap.
+
+Every rate carries its episode count and a 95% Wilson interval (:func:`wilson`); an average of rates (Geo
+Avg, Avg, LIBERO avg) carries a normal-approximation interval of the mean of independent rates
+(:func:`mean_rate_ci`); a mean of per-episode values (swap cosine, KL, L2) carries mean +- 1.96 s/sqrt(n).
+A table whose CSV is missing says so; where the kit's numbers do not show the paper's pattern, the table
+says so in a sentence (:func:`pattern_sentence`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .evaluate import DIAG_COLUMNS, ROLLOUT_COLUMNS, SLOT_TYPES, SWAP_COLUMNS, TRAJ_COLUMNS
+from .exercises import exercise
+from .paper import markdown_table, paper_table
+
+# The paper's seven LIBERO-Plus axes, in Table 2's column order; the geometric three form Geo Avg.
+AXES = ("camera", "robot", "layout", "light", "background", "language", "noise")
+GEO_AXES = ("camera", "robot", "layout")
+# Table 1's suites and the paper's column names for them.
+SUITE_COLUMNS = {"libero_spatial": "libero_spatial", "libero_object": "libero_object", "libero_goal": "libero_goal",
+                 "libero_10": "libero_long"}
+A1_VARIANTS = ("V2", "V1", "V3", "V0")
+A2_METHODS = {"V0": "OA-WAM (full)", "V1": "OA-WAM (V1; mask off)", "mean-pool": "OA-WAM (mean pool head)",
+              "holistic": "holistic baseline (same trunk, no slots)"}
+Z95 = 1.959963984540054
+
+
+# ---- statistics -------------------------------------------------------------------------------------------
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate k/n, as fractions in [0, 1]; n = 0 gives (nan, nan).
+
+    >>> [round(x, 3) for x in wilson(7, 10)]
+    [0.397, 0.892]
+    >>> wilson(0, 10)[0]
+    0.0
+    """
+    if n < 0 or k < 0 or k > n:
+        raise ValueError(f"wilson: need 0 <= k <= n, got k={k}, n={n}")
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    lo, hi = max(0.0, centre - half), min(1.0, centre + half)
+    return (0.0 if k == 0 else lo), (1.0 if k == n else hi)  # exact ends (no float round-off at 0/n and n/n)
+
+
+def mean_rate_ci(ks: Sequence[int], ns: Sequence[int], z: float = Z95) -> tuple[float, float, float]:
+    """(mean, lo, hi) of the unweighted mean of independent rates k_i/n_i (Geo Avg, Avg).
+
+    The interval is the normal approximation with the Agresti-Caffo '+1 success, +1 failure' adjustment of
+    each rate's variance, so a rate of 0/n or n/n still has a non-zero width; clipped to [0, 1].
+    """
+    if len(ks) == 0 or len(ks) != len(ns) or any(n <= 0 for n in ns):
+        return float("nan"), float("nan"), float("nan")
+    m = len(ks)
+    mean = sum(k / n for k, n in zip(ks, ns, strict=True)) / m
+    var = sum(((k + 1) / (n + 2)) * (1 - (k + 1) / (n + 2)) / (n + 2) for k, n in zip(ks, ns, strict=True)) / (m * m)
+    half = z * math.sqrt(var)
+    return mean, max(0.0, mean - half), min(1.0, mean + half)
+
+
+def mean_ci(x: Sequence[float], z: float = Z95) -> tuple[float, float, float, float, int]:
+    """(mean, std, lo, hi, n) of per-episode values; the interval is mean +- z s/sqrt(n) (nan for n < 2)."""
+    a = np.asarray([v for v in x if v == v], dtype=np.float64)  # drop NaN
+    n = len(a)
+    if n == 0:
+        return float("nan"), float("nan"), float("nan"), float("nan"), 0
+    mean = float(a.mean())
+    sd = float(a.std(ddof=1)) if n > 1 else float("nan")
+    half = z * sd / math.sqrt(n) if n > 1 else float("nan")
+    return mean, sd, mean - half, mean + half, n
+
+
+class Rate:
+    """A success rate with its counts and 95% interval (percent), formatted as '40.0 [16.8, 68.7] n=10'."""
+
+    def __init__(self, k: int, n: int, lo: float | None = None, hi: float | None = None, mean: float | None = None):
+        self.k, self.n = int(k), int(n)
+        self.p = (mean if mean is not None else (k / n if n else float("nan")))
+        if lo is None or hi is None:
+            lo, hi = wilson(self.k, self.n)
+        self.lo, self.hi = lo, hi
+
+    @property
+    def pct(self) -> float:
+        return 100 * self.p
+
+    def __str__(self) -> str:
+        if self.n == 0:
+            return "not run"
+        return f"{100 * self.p:.1f} [{100 * self.lo:.1f}, {100 * self.hi:.1f}] n={self.n}"
+
+
+NOT_RUN = Rate(0, 0)
+
+
+def rate_of(df: pd.DataFrame) -> Rate:
+    """Pooled success rate of rollout rows (every episode counts once)."""
+    return Rate(int(df["success"].sum()), len(df))
+
+
+def mean_of_rates(rates: Sequence[Rate]) -> Rate:
+    """Unweighted mean of rates (Geo Avg, Avg), with :func:`mean_rate_ci`; 'not run' if any is missing."""
+    if not rates or any(r.n == 0 for r in rates):
+        return NOT_RUN
+    m, lo, hi = mean_rate_ci([r.k for r in rates], [r.n for r in rates])
+    return Rate(sum(r.k for r in rates), sum(r.n for r in rates), lo, hi, mean=m)
+
+
+def fmt_mean(x: Sequence[float], digits: int = 2) -> str:
+    """'0.42 +- 0.10 [0.36, 0.48] n=12' (mean +- std [95% CI of the mean] episodes), or 'not run'."""
+    mean, sd, lo, hi, n = mean_ci(x)
+    if n == 0:
+        return "not run"
+    if n == 1:
+        return f"{mean:.{digits}f} (n=1, no spread)"
+    return f"{mean:.{digits}f} +- {sd:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}] n={n}"
+
+
+# ---- the paper's pattern, in one sentence ----------------------------------------------------------------------
+def pattern_sentence(claim: str, a_name: str, a: Rate | tuple, b_name: str, b: Rate | tuple,
+                     higher_is_better: bool = True) -> str:
+    """Does the kit show the paper's 'a beats b'? a, b: Rate, or (mean, lo, hi, n) of a per-episode mean.
+
+    Returns one plain sentence: shows the pattern (intervals separate), points that way but the intervals
+    overlap, does not show it, or cannot tell (one side not run).
+    """
+    def parts(x):
+        if isinstance(x, Rate):
+            return x.p, x.lo, x.hi, x.n
+        return x
+
+    (pa, la, ha, na), (pb, lb, hb, nb) = parts(a), parts(b)
+    if na == 0 or nb == 0 or pa != pa or pb != pb:
+        missing = a_name if na == 0 or pa != pa else b_name
+        return f"{claim}: cannot be checked here, {missing} was not run."
+    sign = 1 if higher_is_better else -1
+    better = "above" if higher_is_better else "below"
+    if sign * (pa - pb) > 0:
+        separate = (la > hb) if higher_is_better else (ha < lb)
+        if separate and la == la and hb == hb:
+            return f"{claim}: the kit shows it ({a_name} {better} {b_name}, 95% intervals separate)."
+        return (f"{claim}: the kit points the same way ({a_name} {better} {b_name}) but the 95% intervals "
+                f"overlap, so these episode counts cannot tell the two apart.")
+    return (f"{claim}: **the kit does not show this pattern** ({a_name} is not {better} {b_name}: "
+            f"{_short(pa)} vs {_short(pb)}).")
+
+
+def _short(v: float) -> str:
+    return f"{v:.3g}"
+
+
+# ---- reading the result files ----------------------------------------------------------------------------------
+def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, list[str]]:
+    """Every CSV under `results` whose header holds `columns`, concatenated; plus their file names.
+
+    A row repeated by a rerun (same identity columns) is kept once (the last), so appending a rerun never
+    double-counts episodes.
+    """
+    frames, names = [], []
+    if results.is_dir():
+        for p in sorted(results.rglob("*.csv")):
+            if "tmp" in p.relative_to(results).parts:
+                continue
+            try:
+                head = pd.read_csv(p, nrows=0)
+            except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError):
+                continue
+            if all(c in head.columns for c in columns):
+                df = pd.read_csv(p)
+                df["source_file"] = str(p.relative_to(results))
+                frames.append(df)
+                names.append(str(p.relative_to(results)))
+    if not frames:
+        return pd.DataFrame(columns=list(columns) + ["source_file"]), names
+    df = pd.concat(frames, ignore_index=True)
+    key = [c for c in columns if c not in ("success", "steps", "cosine", "residual_norm", "disp_norm", "t", "x", "y",
+                                           "z", "queries", "target_attn", "perm_kl", "action_l2", "insertion_drift",
+                                           "target_slot", "swap_slot", "target_name", "swap_name", "horizon",
+                                           "intervention", "init_state")]
+    if "t" in columns:
+        key = key + ["t"]
+    df = df.drop_duplicates(subset=key, keep="last").reset_index(drop=True)
+    return df, names
+
+
+def load_results(results: Path | str) -> dict[str, tuple[pd.DataFrame, list[str]]]:
+    """{'rollouts', 'swap', 'diag', 'traj', 'latency'} -> (rows, source files) from the result folder."""
+    results = Path(results)
+    out = {
+        "rollouts": _read_kind(results, ROLLOUT_COLUMNS),
+        "swap": _read_kind(results, SWAP_COLUMNS),
+        "diag": _read_kind(results, DIAG_COLUMNS),
+        "traj": _read_kind(results, TRAJ_COLUMNS),
+        "latency": _read_kind(results, ("stage", "ms", "preset", "repeats")),
+    }
+    ro = out["rollouts"][0]
+    if len(ro):
+        ro["success"] = ro["success"].astype(str).str.lower().isin(["true", "1", "1.0"])
+        ro["axis"] = ro["axis"].astype(str)
+    return out
+
+
+def _missing(what: str, results: Path, how: str) -> str:
+    return (f"_No kit numbers yet: no result CSV with {what} under `{results}`. Run `{how}` to measure them; "
+            f"nothing is shown in their place._")
+
+
+def _sources(names: Sequence[str], df: pd.DataFrame) -> str:
+    ck = sorted(set(df["checkpoint"].astype(str))) if "checkpoint" in df and len(df) else []
+    return (f"Source: {len(df)} rows of `{'`, `'.join(names)}` (under data/results/)"
+            + (f"; checkpoints: {', '.join(f'`{c}`' for c in ck)}." if ck else "."))
+
+
+def _variants(df: pd.DataFrame, order: Sequence[str] = ("V0", "V1", "V2", "V3", "holistic", "no-world", "no-compose",
+                                                       "mean-pool")) -> list[str]:
+    have = list(dict.fromkeys(df["variant"].astype(str))) if len(df) else []
+    return [v for v in order if v in have] + [v for v in have if v not in order]
+
+
+# ---- tables ------------------------------------------------------------------------------------------------------
+def _indist(ro: pd.DataFrame, v: str) -> pd.DataFrame:
+    return ro[(ro["variant"].astype(str) == v) & (ro["axis"] == "none")]
+
+
+def _axis_rate(ro: pd.DataFrame, v: str, axis: str) -> Rate:
+    d = ro[(ro["variant"].astype(str) == v) & (ro["axis"] == axis)]
+    return rate_of(d) if len(d) else NOT_RUN
+
+
+def _libero_rate(ro: pd.DataFrame, v: str) -> Rate:
+    """LIBERO: the unweighted mean over the suites that were run (the paper averages its four suites)."""
+    d = _indist(ro, v)
+    per = [rate_of(d[d["suite"] == s]) for s in SUITE_COLUMNS if (d["suite"] == s).any()]
+    return mean_of_rates(per) if len(per) > 1 else (per[0] if per else NOT_RUN)
+
+
+def _lp_avg(ro: pd.DataFrame, v: str, axes: Sequence[str] = AXES) -> Rate:
+    rates = [_axis_rate(ro, v, a) for a in axes]
+    rates = [r for r in rates if r.n]
+    return mean_of_rates(rates) if rates else NOT_RUN
+
+
+def _axes_run(ro: pd.DataFrame, v: str) -> list[str]:
+    return [a for a in AXES if _axis_rate(ro, v, a).n]
+
+
+def table1(ro: pd.DataFrame, names: list[str], results: Path) -> str:
+    lines = ["# Table 1 (kit): in-distribution success per LIBERO suite (%)", "",
+             "Closed-loop rollouts from LIBERO's fixed init states with the suites' standard step limits; success "
+             "is the environment's own check. Cells: success [95% Wilson interval] n=episodes (pooled over seeds)."
+             " Avg: unweighted mean over the suites run, normal-approximation interval.", ""]
+    indist = ro[ro["axis"] == "none"] if len(ro) else ro
+    if not len(indist):
+        lines += [_missing("in-distribution rollouts (axis 'none')", results,
+                           "oawam eval --checkpoint data/checkpoints/<V0> --suite libero_object"), ""]
+    else:
+        rows = []
+        for v in _variants(indist):
+            d = _indist(ro, v)
+            row = {"variant (kit, measured)": v}
+            for s, col in SUITE_COLUMNS.items():
+                row[col] = str(rate_of(d[d["suite"] == s])) if (d["suite"] == s).any() else "not run"
+            row["avg"] = str(_libero_rate(ro, v))
+            row["seeds"] = ",".join(str(x) for x in sorted(set(d["seed"])))
+            rows.append(row)
+        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, indist), ""]
+    paper = paper_table("libero_simpler")
+    cols = ["family", "method"] + list(SUITE_COLUMNS.values()) + ["libero_avg"]
+    lines += ["## The paper's Table 1, LIBERO columns (reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper[cols]), "", "## Pattern check", ""]
+    po = paper[paper["method"].str.startswith("OA-WAM")].iloc[0]
+    if len(indist) and "V0" in set(indist["variant"].astype(str)):
+        d = _indist(ro, "V0")
+        for s, col in SUITE_COLUMNS.items():
+            if (d["suite"] == s).any():
+                r = rate_of(d[d["suite"] == s])
+                verdict = ("lies inside" if r.lo <= po[col] / 100 <= r.hi else
+                           "**is far below**" if r.hi < po[col] / 100 else "is above")
+                lines.append(f"- {s}: the paper reports {po[col]:.1f}% for OA-WAM; the kit's lite V0 reaches "
+                             f"{r.pct:.1f}% (95% CI {100 * r.lo:.1f}-{100 * r.hi:.1f}, n={r.n}), so the paper's "
+                             f"number {verdict} the kit's interval."
+                             + (" The lite model is a few-minute CPU training run on the kit's own scripted "
+                                "demonstrations, not the paper's 7B model; this gap is expected and is the "
+                                "main way the lite results differ from the paper's." if r.hi < po[col] / 100 else ""))
+        if "holistic" in set(indist["variant"].astype(str)):
+            lines.append("- " + pattern_sentence("Paper: object slots do not cost in-distribution accuracy "
+                                                 "(OA-WAM at least as good as holistic models)",
+                                                 "V0", _libero_rate(ro, "V0"), "holistic", _libero_rate(ro, "holistic")))
+    else:
+        lines.append("- No V0 in-distribution rollouts, so the paper's pattern cannot be checked.")
+    return "\n".join(lines) + "\n"
+
+
+def table2(ro: pd.DataFrame, names: list[str], results: Path) -> str:
+    lines = ["# Table 2 (kit): success on the seven perturbation axes (%)", "",
+             "Each axis pools its levels and seeds; Geo Avg is the mean of camera, robot and layout, Avg the mean "
+             "of the axes run (the paper's Avg column is LIBERO-Plus's own aggregate). Cells: success [95% "
+             "interval] n=episodes.", ""]
+    pert = ro[ro["axis"] != "none"] if len(ro) else ro
+    if not len(pert):
+        lines += [_missing("perturbation rollouts", results,
+                           "oawam eval --checkpoint data/checkpoints/<V0> --axis camera"), ""]
+    else:
+        rows = []
+        for v in _variants(pert):
+            row = {"variant (kit, measured)": v}
+            for a in AXES:
+                row[a] = str(_axis_rate(ro, v, a))
+            row["geo_avg"] = str(mean_of_rates([_axis_rate(ro, v, a) for a in GEO_AXES]))
+            row["avg"] = str(_lp_avg(ro, v))
+            row["levels"] = ";".join(f"{a}:{','.join(str(x) for x in sorted(set(pert[(pert['variant'] == v) & (pert['axis'] == a)]['level'])))}"
+                                     for a in AXES if _axis_rate(ro, v, a).n)
+            rows.append(row)
+        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, pert), ""]
+        other = sorted(set(pert["axis"]) - set(AXES))
+        if other:
+            lines += [f"Rows on axes outside the paper's seven ({other}) are not shown.", ""]
+    lines += ["## The paper's Table 2 (reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper_table("libero_plus")), "", "## Pattern check", ""]
+    if len(pert) and "V0" in set(pert["variant"].astype(str)):
+        lines.append("- " + pattern_sentence("Paper: perturbations cost OA-WAM little (LP avg 83.9 vs LIBERO 97.8)",
+                                             "V0 on the perturbed axes", _lp_avg(ro, "V0"),
+                                             "V0 in distribution minus 15 points",
+                                             _shift(_libero_rate(ro, "V0"), -0.15)))
+        if "holistic" in set(pert["variant"].astype(str)):
+            geo = [a for a in GEO_AXES if _axis_rate(ro, "V0", a).n and _axis_rate(ro, "holistic", a).n]
+            lines.append("- " + pattern_sentence(
+                f"Paper: OA-WAM leads on the geometric axes (Geo Avg 84.3 vs <= 79.5 for every holistic method); "
+                f"kit, over {geo or 'no common geometric axis'}", "V0",
+                mean_of_rates([_axis_rate(ro, "V0", a) for a in geo]) if geo else NOT_RUN, "holistic",
+                mean_of_rates([_axis_rate(ro, "holistic", a) for a in geo]) if geo else NOT_RUN))
+        if _axis_rate(ro, "V0", "noise").n and _axis_rate(ro, "V0", "light").n:
+            lines.append("- " + pattern_sentence("Paper: sensor noise is OA-WAM's weakest axis (75.6 vs light 96.5)",
+                                                 "light", _axis_rate(ro, "V0", "light"), "noise",
+                                                 _axis_rate(ro, "V0", "noise")))
+    else:
+        lines.append("- No V0 perturbation rollouts, so the paper's pattern cannot be checked.")
+    return "\n".join(lines) + "\n"
+
+
+def _shift(r: Rate, d: float) -> Rate:
+    """A reference rate shifted by d (fraction); used only inside a pattern sentence that names the shift."""
+    if r.n == 0:
+        return r
+    return Rate(r.k, r.n, max(0.0, r.lo + d), max(0.0, r.hi + d), mean=max(0.0, r.p + d))
+
+
+def _swap_stats(sw: pd.DataFrame, v: str) -> tuple[float, float, float, int]:
+    d = sw[sw["variant"].astype(str) == v] if len(sw) else sw
+    mean, _, lo, hi, n = mean_ci(d["cosine"].tolist() if len(d) else [])
+    return mean, lo, hi, n
+
+
+def table_a1(ro: pd.DataFrame, sw: pd.DataFrame, names: list[str], results: Path) -> str:
+    lines = ["# A1 (with V3, kit): the key-mask x reset-hook factorial", "",
+             "LIBERO: in-distribution success (mean over suites run); LP camera / robot: the camera and robot-init "
+             "axes; LP avg: mean over the perturbation axes run; swap binding: mean cosine over A2 episodes "
+             "[95% CI] n.", ""]
+    have = [v for v in A1_VARIANTS if (len(ro) and (ro["variant"].astype(str) == v).any())
+            or (len(sw) and (sw["variant"].astype(str) == v).any())]
+    switches = {"V0": ("on", "on"), "V1": ("off", "on"), "V2": ("off", "off"), "V3": ("on", "off")}
+    if not have:
+        lines += [_missing("rollouts or swap-binding rows of V0-V3", results, "bash scripts/eval_lite.sh"), ""]
+    else:
+        rows = []
+        for v in have:
+            m, lo, hi, n = _swap_stats(sw, v)
+            rows.append({"variant (kit)": v, "key_mask": switches[v][0], "reset_hook": switches[v][1],
+                         "libero": str(_libero_rate(ro, v)) if len(ro) else "not run",
+                         "lp_camera": str(_axis_rate(ro, v, "camera")) if len(ro) else "not run",
+                         "lp_robot": str(_axis_rate(ro, v, "robot")) if len(ro) else "not run",
+                         "lp_avg": str(_lp_avg(ro, v)) if len(ro) else "not run",
+                         "swap_binding": f"{m:.2f} [{lo:.2f}, {hi:.2f}] n={n}" if n > 1 else
+                         (f"{m:.2f} n=1" if n == 1 else "not run")})
+        lines += [markdown_table(pd.DataFrame(rows)), "", f"Sources: rollouts {names[0] or '-'}; swap {names[1] or '-'}.", ""]
+    lines += ["## The paper's A1 and V3 tables (reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper_table("ablation_oa")), "", "## Pattern check", ""]
+    if have:
+        for a, b in (("V0", "V1"), ("V0", "V2"), ("V0", "V3"), ("V3", "V1")):
+            if len(ro):
+                lines.append("- " + pattern_sentence(f"Paper: {a} above {b} on LP camera", a, _axis_rate(ro, a, "camera"),
+                                                     b, _axis_rate(ro, b, "camera")))
+        for a, b in (("V0", "V1"), ("V1", "V2"), ("V0", "V3")):
+            lines.append("- " + pattern_sentence(f"Paper: {a} above {b} on swap binding", a, _swap_stats(sw, a), b,
+                                                 _swap_stats(sw, b)))
+    return "\n".join(lines) + "\n"
+
+
+def table_a2(sw: pd.DataFrame, names: list[str], results: Path) -> str:
+    lines = ["# A2 (kit): causal slot intervention (swap binding)", "",
+             "Each episode runs twice from the same fixed init state and seed, once as is and once with the target "
+             "slot's address swapped with another in-scene slot's (everything else fixed). Swap binding is the "
+             "cosine between the mean end-effector residual (swapped minus unswapped) and the displacement from the "
+             "target towards the swapped object. Cells: mean +- std over episodes [95% CI of the mean] n=episodes.",
+             ""]
+    if not len(sw):
+        lines += [_missing("swap-binding rows", results, "bash scripts/eval_lite.sh"), ""]
+    else:
+        rows = []
+        for v in _variants(sw, tuple(A2_METHODS)):
+            d = sw[sw["variant"].astype(str) == v]
+            rows.append({"method (kit, measured)": A2_METHODS.get(v, v), "variant": v,
+                         "swap_binding": fmt_mean(d["cosine"].tolist()),
+                         "intervention": ",".join(sorted(set(d["intervention"].astype(str)))),
+                         "median residual norm (m)": f"{float(np.median(d['residual_norm'])):.3f}"})
+        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, sw), "",
+                  "The holistic baseline has no slots, hence no address to swap; its row (if any) uses the intervention "
+                  "named in its `intervention` column.", ""]
+    lines += ["## The paper's A2 table (reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper_table("swap_binding")), "", "## Pattern check", ""]
+    if len(sw):
+        for b in ("V1", "mean-pool", "holistic"):
+            lines.append("- " + pattern_sentence(f"Paper: full OA-WAM binds far more than {A2_METHODS[b]} "
+                                                 f"(0.87 vs <= 0.19)", "V0", _swap_stats(sw, "V0"), b,
+                                                 _swap_stats(sw, b)))
+        m, lo, hi, n = _swap_stats(sw, "V0")
+        if n and m < 0.5:
+            lines.append(f"- The kit's V0 swap binding ({m:.2f}) is well below the paper's 0.87: at lite scale the "
+                         f"policy does not (yet) route its reach through the target's address as strongly.")
+    return "\n".join(lines) + "\n"
+
+
+def table_a3(ro: pd.DataFrame, names: list[str], results: Path) -> str:
+    lines = ["# A3 (kit): the world-prediction head", "",
+             "V0 trains with L_world; no-world drops it (action and VQ losses only). Cells: success [95% interval] n.", ""]
+    have = [v for v in ("no-world", "V0") if len(ro) and (ro["variant"].astype(str) == v).any()]
+    if "no-world" not in have:
+        lines += [_missing("rollouts of the 'no-world' variant", results, "bash scripts/eval_lite.sh"), ""]
+    if have:
+        rows = [{"world head (kit)": {"no-world": "action only", "V0": "with world (V0)"}[v],
+                 "libero": str(_libero_rate(ro, v)), "lp_camera": str(_axis_rate(ro, v, "camera")),
+                 "lp_avg": str(_lp_avg(ro, v))} for v in have]
+        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, ro[ro["variant"].isin(have)]), ""]
+    lines += ["## The paper's A3 table (reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper_table("ablation_world_head")), "", "## Pattern check", ""]
+    if len(have) == 2:
+        lines.append("- " + pattern_sentence("Paper: the world head helps in distribution (97.8 vs 95.6)", "V0",
+                                             _libero_rate(ro, "V0"), "no-world", _libero_rate(ro, "no-world")))
+        lines.append("- " + pattern_sentence("Paper: the world head helps on LP camera (80.5 vs 73.4)", "V0",
+                                             _axis_rate(ro, "V0", "camera"), "no-world",
+                                             _axis_rate(ro, "no-world", "camera")))
+    return "\n".join(lines) + "\n"
+
+
+def table_a4(ro: pd.DataFrame, dg: pd.DataFrame, names_ro: list[str], names_dg: list[str], results: Path) -> str:
+    lines = ["# A4 (kit): the distractor-consistency loss", "",
+             "LP layout: success on the layout axis [95% interval] n; perm. KL and insertion drift: mean +- std over "
+             "episodes [95% CI] n (lower is better).", ""]
+    have = [v for v in ("no-compose", "V0") if (len(ro) and (ro["variant"].astype(str) == v).any())
+            or (len(dg) and (dg["variant"].astype(str) == v).any())]
+    if "no-compose" not in have:
+        lines += [_missing("rollouts or diagnostics of the 'no-compose' variant", results, "bash scripts/eval_lite.sh"), ""]
+    if have:
+        rows = []
+        for v in have:
+            d = dg[dg["variant"].astype(str) == v] if len(dg) else dg
+            rows.append({"consistency loss (kit)": {"no-compose": "none", "V0": "full (V0)"}[v],
+                         "lp_layout": str(_axis_rate(ro, v, "layout")) if len(ro) else "not run",
+                         "perm_kl": fmt_mean(d["perm_kl"].tolist(), 3) if len(d) else "not run",
+                         "insertion_drift": fmt_mean(d["insertion_drift"].tolist(), 3) if len(d) else "not run"})
+        lines += [markdown_table(pd.DataFrame(rows)), "",
+                  f"Sources: rollouts {names_ro or '-'}; diagnostics {names_dg or '-'}.", ""]
+    lines += ["## The paper's A4 table (reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper_table("ablation_compose")), "", "## Pattern check", ""]
+    if len(have) == 2 and len(dg):
+        for col, claim in (("perm_kl", "Paper: L_compose lowers permutation KL (0.04 vs 0.21)"),
+                           ("insertion_drift", "Paper: L_compose lowers insertion drift (0.05 vs 0.19)")):
+            a = mean_ci(dg[dg["variant"] == "V0"][col].tolist())
+            b = mean_ci(dg[dg["variant"] == "no-compose"][col].tolist())
+            lines.append("- " + pattern_sentence(claim, "V0", (a[0], a[2], a[3], a[4]), "no-compose",
+                                                 (b[0], b[2], b[3], b[4]), higher_is_better=False))
+    if len(have) == 2 and len(ro):
+        lines.append("- " + pattern_sentence("Paper: L_compose helps on LP layout (82.8 vs 78.5)", "V0",
+                                             _axis_rate(ro, "V0", "layout"), "no-compose",
+                                             _axis_rate(ro, "no-compose", "layout")))
+    return "\n".join(lines) + "\n"
+
+
+def failure_split(ro: pd.DataFrame, v: str) -> tuple[float, float, int, str]:
+    """(% of episodes failed with a lost target mask, % failed otherwise, episodes, which rows) for one variant.
+
+    Like the paper's diagnostics table (computed on LIBERO-Plus), the perturbed rows are used when there are
+    any, else the in-distribution ones."""
+    d = ro[ro["variant"].astype(str) == v]
+    scope = "perturbed"
+    if (d["axis"] != "none").any():
+        d = d[d["axis"] != "none"]
+    else:
+        scope = "in-distribution"
+    if not len(d):
+        return float("nan"), float("nan"), 0, scope
+    lost = d["target_lost"].astype(str).str.lower().isin(["true", "1", "1.0"]) if "target_lost" in d else False
+    fail = ~d["success"]
+    return 100 * float((fail & lost).mean()), 100 * float((fail & ~lost).mean()), len(d), scope
+
+
+def table_diagnostics(ro, dg, sw, names, results: Path) -> str:
+    lines = ["# Diagnostics (kit), after the paper's App. I table", "",
+             "target attn.: alpha mass of role query r_1 on the language-bound target slot; perm. KL / action L2: "
+             "change of alpha (KL) and of the un-normalized action chunk (L2 of the translation part, in the "
+             "controller's units x 0.05 m per unit) under a random permutation of the distractor slots; ins. drift: "
+             "L2 change of the normalized action chunk when a distractor slot is inserted into a padding slot; "
+             "failures: % of episodes that failed with the target's mask lost in some frame (perception) or not "
+             "(policy). Cells: mean +- std [95% CI] n=episodes.", ""]
+    vs = _variants(pd.concat([d[["variant"]] for d in (ro, dg, sw) if len(d)], ignore_index=True)) \
+        if any(len(d) for d in (ro, dg, sw)) else []
+    if not vs:
+        lines += [_missing("diagnostics, swap or rollout rows", results, "bash scripts/eval_lite.sh"), ""]
+    else:
+        rows = []
+        for v in vs:
+            d = dg[dg["variant"].astype(str) == v] if len(dg) else dg
+            s = sw[sw["variant"].astype(str) == v] if len(sw) else sw
+            pf, qf, n, scope = failure_split(ro, v) if len(ro) else (float("nan"), float("nan"), 0, "-")
+            rows.append({"variant (kit)": v,
+                         "target_attn": fmt_mean(d["target_attn"].tolist()) if len(d) else "not run",
+                         "swap_binding": fmt_mean(s["cosine"].tolist()) if len(s) else "not run",
+                         "perm_kl": fmt_mean(d["perm_kl"].tolist(), 3) if len(d) else "not run",
+                         "action_l2_m": fmt_mean(d["action_l2"].tolist(), 3) if len(d) else "not run",
+                         "insertion_drift": fmt_mean(d["insertion_drift"].tolist(), 3) if len(d) else "not run",
+                         "perception / policy failure (%)": f"{pf:.1f} / {qf:.1f} (n={n}, {scope})" if n else "not run"})
+        lines += [markdown_table(pd.DataFrame(rows)), "",
+                  f"Sources: rollouts {names[0] or '-'}; diagnostics {names[1] or '-'}; swap {names[2] or '-'}.", ""]
+    lines += ["## The paper's diagnostics table (reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper_table("diagnostics")), "", "## Pattern check", ""]
+    if len(dg) and (dg["variant"] == "V0").any():
+        ta = mean_ci(dg[dg["variant"] == "V0"]["target_attn"].tolist())
+        lines.append(f"- Paper: role query r_1 puts 0.81 of its mass on the target. Kit V0: {ta[0]:.2f} "
+                     f"[{ta[2]:.2f}, {ta[3]:.2f}] n={ta[4]}"
+                     + (" -- **well below the paper's**; at lite scale the role query has not learned to single out "
+                        "the target." if ta[0] == ta[0] and ta[0] < 0.5 else "."))
+    if len(ro) and (ro["variant"] == "V0").any():
+        pf, qf, n, scope = failure_split(ro, "V0")
+        if n:
+            lines.append(f"- Paper: OA-WAM's failures are mostly the policy's (3.4% perception vs 7.2% policy). Kit "
+                         f"V0 ({scope}, n={n}): {pf:.1f}% perception vs {qf:.1f}% policy"
+                         + (", the same direction." if qf >= pf else ", **the opposite direction**.")
+                         + " The kit's masks come from the simulator's segmentation, so a lost target is an "
+                         "occlusion or an object leaving the view, not a segmentation error.")
+    return "\n".join(lines) + "\n"
+
+
+def table_latency(lat: pd.DataFrame, names: list[str], results: Path) -> str:
+    lines = ["# Latency per action chunk (the kit on this machine's CPU) beside the paper's A100 table", ""]
+    if not len(lat):
+        lines += [_missing("latency rows", results, ".venv/bin/python bench/bench_latency.py"), ""]
+    else:
+        keep = [c for c in ("preset", "stage", "ms", "std_ms", "repeats", "device", "threads") if c in lat.columns]
+        lines += [markdown_table(lat[keep].round(2)), "", f"Source: `{'`, `'.join(names)}`.", ""]
+    lines += ["## The paper's latency table (one A100, reported in oa-wam.tex, not measured here)", "",
+              markdown_table(paper_table("latency_a100")), ""]
+    return "\n".join(lines) + "\n"
+
+
+# ---- plots --------------------------------------------------------------------------------------------------------
+def plot_radar(ro: pd.DataFrame, path: Path) -> Path | None:
+    """Seven-axis radar: each kit variant with perturbation rollouts, and the paper's OA-WAM (dashed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pert = ro[ro["axis"].isin(AXES)] if len(ro) else ro
+    if not len(pert):
+        return None
+    ang = np.linspace(0, 2 * np.pi, len(AXES), endpoint=False)
+    fig = plt.figure(figsize=(5.5, 5.5))
+    ax = fig.add_subplot(111, polar=True)
+    po = paper_table("libero_plus")
+    po = po[po["method"].str.startswith("OA-WAM")].iloc[0]
+    vals = [po[a] for a in AXES]
+    ax.plot(np.r_[ang, ang[:1]], vals + vals[:1], "k--", lw=1, label="paper OA-WAM (reported)")
+    for v in _variants(pert):
+        vals = [_axis_rate(ro, v, a).pct if _axis_rate(ro, v, a).n else np.nan for a in AXES]
+        ax.plot(np.r_[ang, ang[:1]], vals + vals[:1], "o-", lw=1.5, label=f"kit {v} (measured)")
+    ax.set_xticks(ang, AXES)
+    ax.set_ylim(0, 100)
+    ax.set_title("Success (%) on the seven perturbation axes", fontsize=10)
+    ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(-0.15, -0.15))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_camera_sweep(ro: pd.DataFrame, path: Path) -> Path | None:
+    """Success vs camera-shift level for V0 and V1 (Wilson error bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cam = ro[(ro["axis"] == "camera") & ro["variant"].isin(["V0", "V1"])] if len(ro) else ro
+    if not len(cam):
+        return None
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for v in ("V0", "V1"):
+        d = cam[cam["variant"] == v]
+        if not len(d):
+            continue
+        lv = sorted(set(d["level"]))
+        rs = [rate_of(d[d["level"] == x]) for x in lv]
+        p = np.array([r.pct for r in rs])
+        err = np.array([[r.pct - 100 * r.lo for r in rs], [100 * r.hi - r.pct for r in rs]])
+        ax.errorbar(lv, p, yerr=err, marker="o", capsize=3, label=f"kit {v} (n={min(r.n for r in rs)}+ per level)")
+    if "level_deg" in cam.columns:
+        ax.set_xlabel("camera shift (deg)")
+    else:
+        ax.set_xlabel("camera level (sim.perturb.LEVELS['camera'], larger = larger shift)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_title("Success vs camera shift (95% Wilson intervals)", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_role_attention(dg: pd.DataFrame, path: Path) -> Path | None:
+    """Heat maps of the mean alpha mass of each role query over slot types, one panel per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not len(dg):
+        return None
+    cols = [c for c in dg.columns if c.startswith("attn_r")]
+    if not cols:
+        return None
+    n_roles = 1 + max(int(c.split("_")[1][1:]) for c in cols)
+    vs = [v for v in _variants(dg) if dg[dg["variant"] == v][cols].notna().all(axis=1).any()]
+    if not vs:
+        return None
+    fig, axes = plt.subplots(1, len(vs), figsize=(3.6 * len(vs), 3.0), squeeze=False)
+    for ax, v in zip(axes[0], vs, strict=True):
+        d = dg[dg["variant"] == v]
+        m = np.array([[d[f"attn_r{r}_{s}"].mean() for s in SLOT_TYPES] for r in range(n_roles)])
+        im = ax.imshow(m, vmin=0, vmax=1, cmap="viridis")
+        for r in range(n_roles):
+            for s in range(len(SLOT_TYPES)):
+                ax.text(s, r, f"{m[r, s]:.2f}", ha="center", va="center", fontsize=7,
+                        color="white" if m[r, s] < 0.6 else "black")
+        ax.set_xticks(range(len(SLOT_TYPES)), SLOT_TYPES, rotation=30, fontsize=7)
+        ax.set_yticks(range(n_roles), [f"r{r + 1}" for r in range(n_roles)], fontsize=7)
+        ax.set_title(f"kit {v}: role-query attention (n={len(d)})", fontsize=8)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def plot_swap_trajectories(tr: pd.DataFrame, path: Path) -> Path | None:
+    """Top-down (x, y) end-effector paths with and without the address swap, for V0 and V1 (first episode)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not len(tr):
+        return None
+    vs = [v for v in ("V0", "V1", "mean-pool", "holistic") if (tr["variant"] == v).any()][:2] or _variants(tr)[:2]
+    fig, axes = plt.subplots(1, len(vs), figsize=(4.2 * len(vs), 4), squeeze=False)
+    for ax, v in zip(axes[0], vs, strict=True):
+        d = tr[tr["variant"] == v]
+        first = d.sort_values(["task", "seed", "episode"]).iloc[0]
+        e = d[(d["task"] == first["task"]) & (d["seed"] == first["seed"]) & (d["episode"] == first["episode"])]
+        for cond, style in (("orig", "b-"), ("swap", "r-")):
+            c = e[e["condition"] == cond].sort_values("t")
+            ax.plot(c["x"], c["y"], style, lw=1.5, label={"orig": "unswapped", "swap": "address swapped"}[cond])
+            if len(c):
+                ax.plot(c["x"].iloc[0], c["y"].iloc[0], "ko", ms=4)
+        for cond, mk, lab in (("target", "*", "target"), ("swap_object", "P", "swapped object")):
+            c = e[e["condition"] == cond]
+            if len(c):
+                ax.plot(c["x"], c["y"], mk, ms=12, mec="black", label=lab)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"kit {v}: task {first['task']}, episode {first['episode']}", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.suptitle("Top-down end-effector paths under an address swap", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---- the entry point ------------------------------------------------------------------------------------------------
+def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("reports/lite")) -> list[tuple[str, str]]:
+    """Write every kit table (markdown) and plot (PNG) into `out_dir`; return [(title, path relative to out_dir)].
+
+    Reads only the result CSVs under `results`; a table whose CSV is missing says so.
+    """
+    results, out_dir = Path(results), Path(out_dir)
+    if results.exists() and not results.is_dir():
+        raise ValueError(f"results path '{results}' is a file, expected the folder of result CSVs")
+    (out_dir / "tables").mkdir(parents=True, exist_ok=True)
+    (out_dir / "plots").mkdir(parents=True, exist_ok=True)
+    R = load_results(results)
+    (ro, n_ro), (sw, n_sw), (dg, n_dg), (tr, _), (lat, n_lat) = (R[k] for k in ("rollouts", "swap", "diag", "traj",
+                                                                                  "latency"))
+    out: list[tuple[str, str]] = []
+
+    def put(name: str, title: str, text: str) -> None:
+        (out_dir / "tables" / name).write_text(text)
+        out.append((title, f"tables/{name}"))
+
+    put("table1_libero.md", "Table 1: in-distribution success per suite", table1(ro, n_ro, results))
+    put("table2_perturbations.md", "Table 2: seven perturbation axes + Geo Avg", table2(ro, n_ro, results))
+    put("a1_oa_factorial.md", "A1: V0-V3 key-mask x reset-hook factorial", table_a1(ro, sw, [", ".join(n_ro),
+                                                                                          ", ".join(n_sw)], results))
+    put("a2_swap_binding.md", "A2: swap binding", table_a2(sw, n_sw, results))
+    put("a3_world_head.md", "A3: world head", table_a3(ro, n_ro, results))
+    put("a4_compose_loss.md", "A4: distractor-consistency loss", table_a4(ro, dg, n_ro, n_dg, results))
+    put("diagnostics.md", "Diagnostics", table_diagnostics(ro, dg, sw, [", ".join(n_ro), ", ".join(n_dg),
+                                                                         ", ".join(n_sw)], results))
+    put("latency.md", "Latency per action chunk", table_latency(lat, n_lat, results))
+    if len(ro):  # the per-episode rows, for anyone who wants to recompute a number
+        ro.drop(columns=["source_file"]).to_csv(out_dir / "tables" / "rollouts_all.csv", index=False)
+        out.append(("All rollout rows used above (CSV)", "tables/rollouts_all.csv"))
+    for fn, name, title, src in ((plot_radar, "radar_axes.png", "Plot: radar over the seven axes", ro),
+                                 (plot_camera_sweep, "camera_sweep.png", "Plot: success vs camera level (V0, V1)", ro),
+                                 (plot_role_attention, "role_attention.png", "Plot: role-query attention over slot types", dg),
+                                 (plot_swap_trajectories, "swap_trajectories.png",
+                                  "Plot: top-down ee trajectories under a swap", tr)):
+        p = fn(src, out_dir / "plots" / name)
+        if p is None:
+            out.append((f"{title} -- not drawn: its result CSV is missing", f"tables/{_MISSING_PLOTS}"))
+        else:
+            out.append((title, f"plots/{name}"))
+    missing = [t for t, r in out if r == f"tables/{_MISSING_PLOTS}"]
+    (out_dir / "tables" / _MISSING_PLOTS).write_text(
+        "# Plots not drawn\n\n" + ("\n".join(f"- {t}" for t in missing) if missing else "None: every plot was drawn.")
+        + f"\n\nResult folder read: `{results}`.\n")
+    return out
+
+
+_MISSING_PLOTS = "plots_missing.md"
+
+
+# ---- exercise checkers for notebook 08 (expected answers computed by this module) -----------------------------------
+@exercise("08.wilson_lo", "Lower end (as a fraction) of the 95% Wilson interval for 7 successes in 10 episodes?",
+          tol=0.005)
+def _ex_wilson_lo() -> float:
+    return wilson(7, 10)[0]
+
+
+@exercise("08.geo_avg", "Geo Avg (%) of a model with camera 6/20, robot 10/20 and layout 14/20 successes?", tol=0.05)
+def _ex_geo_avg() -> float:
+    return 100 * mean_of_rates([Rate(6, 20), Rate(10, 20), Rate(14, 20)]).p
+
+
+@exercise("08.n_needed", "Fewest episodes n for which 0 successes gives a 95% Wilson upper bound below 10%?")
+def _ex_n_needed() -> int:
+    return next(n for n in range(1, 1000) if wilson(0, n)[1] < 0.10)

@@ -393,7 +393,7 @@ class LabelEncoder:
         """list of n phrases -> (n, label_dim) float."""
         todo = [p for p in dict.fromkeys(phrases) if p not in self._cache]
         if todo:
-            self._cache.update(zip(todo, self._embed(todo)))
+            self._cache.update(zip(todo, self._embed(todo), strict=True))
         return torch.stack([self._cache[p] for p in phrases]) if phrases else torch.zeros(0, self.dim)
 
 

@@ -231,7 +231,7 @@ def demo_frames(cfg: Config, max_frames: int = 4000, stride: int = 2) -> tuple[n
         d = demos_dir(cfg.name, suite)
         files = list_demos(d) if d.exists() else []
         for path in files:
-            for i, demo in _iter_demos(path, read_demo):
+            for _i, demo in _iter_demos(path, read_demo):
                 rgb = np.asarray(demo["obs/agentview_rgb"] if "obs/agentview_rgb" in demo else demo["agentview_rgb"])
                 frames.append(rgb[::stride])
                 eps.append(np.full(len(rgb[::stride]), ep))

@@ -1,0 +1,341 @@
+"""Perception to raw slots (path I-B, §3.2 Eq. 2 inputs, App. B "Path I-B").
+
+For each slot k of frame t the paper forms
+
+    raw_k^t = [ f_k^t (256) | p_k^t (9) | l_k (256) | shape_k (15) ]           (+ the kit's 4 flags = 540)
+
+from SAM 3 masks, mask-pooled DINOv3 features, the simulator pose and the T5 label of the noun phrase;
+`addr_in_k = [l_k | f_k^(0)]` feeds f_addr once at t=0. The lite kit (design.md §3):
+
+- masks: the simulator's instance segmentation (`obs['seg']`, `obs['seg_names']`) instead of SAM 3;
+  instance ids persist across frames, which stands in for SAM 3's concept tracking;
+- f_k^t: the frozen lite VQ-VAE encoder's feature map, mask-pooled, then its fixed linear map (vq.py);
+- p_k^t (9): position normalized to the workspace box in [-1, 1]^3 + the 6-d rotation of Zhou et al.
+  (first two columns of the rotation matrix) from the simulator's wxyz quaternion; the robot slot's pose
+  is the end-effector's, from `obs['state']`. The workspace box is the kit's choice: x, y in [-0.5, 0.5] m
+  around the world origin, z in [-0.1, 0.5] m around the supporting surface (the lowest object at t=0),
+  so table scenes (z ~ 0.9 m) and floor scenes (z ~ 0 m) share one range;
+- shape_k (15): normalized centroid (2), bounding box x0 y0 x1 y1 (4), second-order moments (7:
+  central moments mu20 mu02 mu11, orientation cos 2θ and sin 2θ, major and minor axis length), area (1),
+  convexity (1: area over convex-hull area), all from the mask at camera resolution;
+- l_k: label embedding of the noun phrase naming the object (language.py); "robot" for slot 0;
+  the "unknown" label for objects no phrase names (distractors);
+- flags (4): valid, visible (mask not empty), is robot, named by the instruction.
+
+Slot order is fixed per episode at t=0: robot in slot 0, then the target, the reference, then every other
+object sorted by name; padding slots after them are flagged (valid False, role 2, zeros).
+
+Bad input (each tested): more objects than N_max -> the target, reference and other named objects are
+kept and the distractors farthest from the target (at t=0) are dropped with a warning; a ValueError if
+named objects alone exceed N_max. A named object with an empty mask -> kept valid with visible=0, a zero
+feature and a zero shape. An instruction naming an object not in the scene -> LanguageError. NaN in a pose
+or the state -> ValueError naming the object. Images or masks of the wrong size -> ValueError naming the key.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .config import Config
+from .language import ROBOT_PHRASE, UNKNOWN, LabelEncoder, LanguageError, disambiguate, parse_instruction, task_info
+from .vq import preprocess
+
+ROLE_ROBOT, ROLE_OBJECT, ROLE_PAD = 0, 1, 2
+ROBOT_INSTANCES = ("Panda0", "OnTheGroundPanda0", "MountedPanda0", "RethinkMount0", "NullMount0", "PandaGripper0")
+WORKSPACE_XY = 0.5  # half extent of the workspace box in x and y (m)
+WORKSPACE_Z = (-0.1, 0.5)  # z range of the box relative to the supporting surface (m)
+MASK_BACKEND = "simulator instance segmentation (kit stand-in for SAM 3 masks and tracking)"
+
+
+def is_robot(name: str) -> bool:
+    return name in ROBOT_INSTANCES or any(k in name.lower() for k in ("panda", "gripper", "robot", "mount"))
+
+
+# ---- pose (9-d) ---------------------------------------------------------------------------------
+def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) unit quaternion wxyz -> (..., 3, 3) rotation matrix."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True).clip(1e-12)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def axisangle_to_matrix(v: np.ndarray) -> np.ndarray:
+    """(3,) axis-angle -> (3, 3) (Rodrigues)."""
+    v = np.asarray(v, dtype=np.float64)
+    th = np.linalg.norm(v)
+    if th < 1e-12:
+        return np.eye(3)
+    k = v / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def rot6d(R: np.ndarray) -> np.ndarray:
+    """Zhou et al. 6-d rotation: the first two columns of R, (..., 3, 3) -> (..., 6)."""
+    return np.concatenate([R[..., :, 0], R[..., :, 1]], -1)
+
+
+def rot6d_to_matrix(d6: np.ndarray) -> np.ndarray:
+    """Inverse of `rot6d` by Gram-Schmidt (Zhou et al.), (..., 6) -> (..., 3, 3)."""
+    a, b = d6[..., :3], d6[..., 3:]
+    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    b = b - (x * b).sum(-1, keepdims=True) * x
+    y = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    return np.stack([x, y, np.cross(x, y)], -1)
+
+
+def normalize_position(xyz: np.ndarray, surface_z: float) -> np.ndarray:
+    """World xyz (m) -> the workspace box in [-1, 1]^3 (clipped); see the module docstring."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    lo = np.array([-WORKSPACE_XY, -WORKSPACE_XY, surface_z + WORKSPACE_Z[0]])
+    hi = np.array([WORKSPACE_XY, WORKSPACE_XY, surface_z + WORKSPACE_Z[1]])
+    return np.clip(2 * (xyz - lo) / (hi - lo) - 1, -1, 1)
+
+
+def pose9(xyz: np.ndarray, R: np.ndarray, surface_z: float) -> np.ndarray:
+    """[normalized position (3) | rot6d (6)]."""
+    return np.concatenate([normalize_position(xyz, surface_z), rot6d(R)])
+
+
+# ---- mask-shape descriptor (15-d) ---------------------------------------------------------------
+def _hull_area(points: np.ndarray) -> float:
+    """Area of the convex hull of (n, 2) points (Andrew's monotone chain + shoelace)."""
+    pts = np.unique(points, axis=0)
+    if len(pts) < 3:
+        return 0.0
+    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
+
+    def half(seq):
+        h: list = []
+        for p in seq:
+            while len(h) >= 2 and np.cross(h[-1] - h[-2], p - h[-2]) <= 0:
+                h.pop()
+            h.append(p)
+        return h
+
+    hull = np.array(half(pts)[:-1] + half(pts[::-1])[:-1])
+    x, y = hull[:, 0], hull[:, 1]
+    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def shape_descriptor(mask: np.ndarray) -> np.ndarray:
+    """(C, C) bool mask -> (15,) descriptor (module docstring); zeros for an empty mask.
+
+    Coordinates are normalized to [-1, 1] (x right, y down); moments and axis lengths are in those units.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    C = mask.shape[0]
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return np.zeros(15, dtype=np.float32)
+    u = (xs + 0.5) / C * 2 - 1  # pixel centres in [-1, 1]
+    v = (ys + 0.5) / C * 2 - 1
+    cx, cy = u.mean(), v.mean()
+    bbox = [xs.min() / C * 2 - 1, ys.min() / C * 2 - 1, (xs.max() + 1) / C * 2 - 1, (ys.max() + 1) / C * 2 - 1]
+    mu20, mu02, mu11 = ((u - cx) ** 2).mean(), ((v - cy) ** 2).mean(), ((u - cx) * (v - cy)).mean()
+    theta2 = np.arctan2(2 * mu11, mu20 - mu02)
+    tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
+    disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
+    major, minor = 2 * np.sqrt(max(tr / 2 + disc, 0.0)), 2 * np.sqrt(max(tr / 2 - disc, 0.0))
+    area = len(xs) / (C * C)
+    # convexity: pixel area over the convex-hull area of the pixels' corners (1 for a rectangle)
+    corners = np.concatenate([np.stack([xs + dx, ys + dy], 1) for dx in (0, 1) for dy in (0, 1)])
+    convexity = len(xs) / max(_hull_area(corners), 1.0)
+    out = [cx, cy, *bbox, mu20, mu02, mu11, np.cos(theta2), np.sin(theta2), major, minor, area, convexity]
+    return np.asarray(out, dtype=np.float32)
+
+
+# ---- raw slot layout ----------------------------------------------------------------------------
+def raw_slot_layout(cfg: Config) -> dict[str, slice]:
+    """Where each piece sits in raw_k^t: feature | pose | label | shape | flags (paper 256+9+256+15+4 = 540)."""
+    widths = [("feature", cfg.feat_proj_dim), ("pose", cfg.pose_dim), ("label", cfg.label_dim),
+              ("shape", cfg.shape_dim), ("flags", cfg.raw_extra_dim)]
+    out, i = {}, 0
+    for name, w in widths:
+        out[name] = slice(i, i + w)
+        i += w
+    assert i == cfg.raw_dim, (i, cfg.raw_dim)
+    return out
+
+
+FLAGS = ("valid", "visible", "robot", "named")
+
+
+# ---- the episode-level object -------------------------------------------------------------------
+def _check_obs(cfg: Config, obs: dict) -> None:
+    C = cfg.camera_size
+    for key in ("agentview_rgb", "seg", "seg_names", "object_poses", "state"):
+        if key not in obs:
+            raise ValueError(f"perception: observation lacks key '{key}'")
+    rgb, seg = np.asarray(obs["agentview_rgb"]), np.asarray(obs["seg"])
+    if rgb.shape != (C, C, 3):
+        raise ValueError(f"perception: 'agentview_rgb' has shape {rgb.shape}, expected ({C}, {C}, 3) "
+                         f"(cfg.camera_size={C})")
+    if seg.shape != (C, C):
+        raise ValueError(f"perception: 'seg' has shape {seg.shape}, expected ({C}, {C})")
+    state = np.asarray(obs["state"], dtype=np.float64)
+    if state.shape != (7,) or not np.isfinite(state).all():
+        raise ValueError(f"perception: 'state' must be 7 finite numbers, got {state}")
+
+
+class EpisodePerception:
+    """Frozen perception of one episode: `reset(obs, suite, task_id)` at t=0, then `frame(obs)` per step.
+
+    reset parses the instruction (path T1), grounds its phrases in the scene at t=0, fixes the slot order
+    and caches addr_in = [label | f^(0)]. frame(obs) returns the frame's slots (see `frame`).
+    `backend` names the stand-ins that produced the slots.
+    """
+
+    def __init__(self, cfg: Config, vq, labels: LabelEncoder | None = None):
+        if cfg.mask_backend != "sim":
+            raise ValueError(f"config field 'mask_backend': {cfg.mask_backend!r} (SAM 3) has no offline weights; "
+                             "use mask_backend='sim'")
+        self.cfg, self.vq = cfg, vq
+        self.labels = labels if labels is not None else LabelEncoder(cfg)
+        self.layout = raw_slot_layout(cfg)
+        self.backend = {"masks": MASK_BACKEND, "features": getattr(vq, "backend", type(vq).__name__),
+                        "labels": self.labels.backend}
+        self.slot_names: list[str] = []
+
+    # ---- t = 0 ----------------------------------------------------------------------------------
+    def reset(self, obs: dict, suite: str | None = None, task_id: int | None = None,
+              instruction: str | None = None, bddl: dict | None = None) -> dict:
+        """Start an episode from its first observation. Give (suite, task_id) or a parsed `bddl` dict.
+
+        Returns the t=0 frame dict (as `frame`).
+        """
+        cfg = self.cfg
+        _check_obs(cfg, obs)
+        if bddl is None:
+            if suite is None or task_id is None:
+                raise ValueError("EpisodePerception.reset: give (suite, task_id) or bddl")
+            bddl = task_info(suite, int(task_id))
+        text = instruction or obs.get("instruction") or (bddl.language if hasattr(bddl, "language") else "")
+        self.parse = parse_instruction(text, bddl)
+        seg_names = list(obs["seg_names"])
+        poses = {k: np.asarray(v, dtype=np.float64) for k, v in obs["object_poses"].items()}
+        scene = [n for n in seg_names[1:] if not is_robot(n) and n in poses]
+        for n in scene:
+            if not np.isfinite(poses[n]).all():
+                raise ValueError(f"perception: NaN/inf in the pose of '{n}' at t=0")
+        ground = disambiguate(self.parse, {n: poses[n][:3] for n in scene})  # raises if a phrase is absent
+        for ph, g in ground.items():
+            pinned = self.parse["instances"].get(ph)
+            if pinned is not None and pinned != g["instance"]:
+                warnings.warn(f"phrase {ph!r}: the t=0 relation picks {g['instance']}, the BDDL names {pinned}",
+                              stacklevel=2)
+        self.grounding = ground
+        inst_phrase: dict[str, str] = {}
+        for ph in self.parse["noun_phrases"]:
+            inst_phrase.setdefault(ground[ph]["instance"], ph)
+        target = ground[self.parse["target"]]["instance"]
+        reference = ground[self.parse["reference"]]["instance"] if self.parse["reference"] else None
+        order = [target] + ([reference] if reference and reference != target else [])
+        order += sorted(n for n in scene if n not in order)
+        named = set(inst_phrase)
+        if len(order) > cfg.n_max:
+            n_named = len([n for n in order if n in named])
+            if n_named > cfg.n_max:
+                raise ValueError(f"perception: the instruction names {n_named} objects but N_max={cfg.n_max}")
+            distract = [n for n in order if n not in named]
+            far = sorted(distract, key=lambda n: -np.linalg.norm(poses[n][:2] - poses[target][:2]))
+            drop = set(far[: len(order) - cfg.n_max])
+            warnings.warn(f"perception: {len(order)} objects > N_max={cfg.n_max}; dropping the distractors farthest "
+                          f"from the target: {sorted(drop)}", stacklevel=2)
+            order = [n for n in order if n not in drop]
+        self.slot_names = ["robot"] + order + [""] * (cfg.n_max - len(order))  # (S,)
+        self.named = [False] + [n in named for n in order] + [False] * (cfg.n_max - len(order))
+        self.slot_phrases = [ROBOT_PHRASE] + [inst_phrase.get(n, UNKNOWN) for n in order] + [""] * (cfg.n_max - len(order))
+        self.surface_z = float(min(poses[n][2] for n in scene)) if scene else 0.0
+        S = cfg.n_slots
+        self.valid = np.array([True] + [True] * len(order) + [False] * (cfg.n_max - len(order)))  # (S,)
+        self.role = np.where(self.valid, ROLE_OBJECT, ROLE_PAD)
+        self.role[0] = ROLE_ROBOT
+        has_ref = bool(reference) and reference != target and reference in order
+        self.role_target = np.array([1, 2 if has_ref else -1])
+        self.distractor_mask = self.valid.copy()
+        self.distractor_mask[:3] = False
+        if not has_ref and S > 2:
+            self.distractor_mask[2] = self.valid[2]
+        lab = self.labels([p for p in self.slot_phrases if p])  # (n_valid, label_dim)
+        self.label = torch.zeros(S, cfg.label_dim)
+        self.label[torch.from_numpy(self.valid)] = lab.float()
+        first = self.frame(obs)
+        self.addr_in = torch.cat([self.label, first["feat"]], -1)  # (S, addr_in_dim), [label | f^(0)]
+        first["addr_in"] = self.addr_in
+        return first
+
+    # ---- every frame ----------------------------------------------------------------------------
+    def frames(self, obs_list: list[dict]) -> dict[str, torch.Tensor]:
+        """Batched `frame` over N observations: every value gets a leading N axis."""
+        if not self.slot_names:
+            raise RuntimeError("EpisodePerception: call reset(obs, suite, task_id) first")
+        cfg = self.cfg
+        S, C = cfg.n_slots, cfg.camera_size
+        for obs in obs_list:
+            _check_obs(cfg, obs)
+        N = len(obs_list)
+        masks = np.zeros((N, S, C, C), dtype=bool)
+        pose = np.zeros((N, S, cfg.pose_dim), dtype=np.float32)
+        shape = np.zeros((N, S, cfg.shape_dim), dtype=np.float32)
+        for i, obs in enumerate(obs_list):
+            seg = np.asarray(obs["seg"])
+            ids = {n: k for k, n in enumerate(obs["seg_names"])}
+            robot_ids = [k for n, k in ids.items() if is_robot(n)]
+            masks[i, 0] = np.isin(seg, robot_ids)
+            st = np.asarray(obs["state"], dtype=np.float64)
+            pose[i, 0] = pose9(st[:3], axisangle_to_matrix(st[3:6]), self.surface_z)
+            for k, name in enumerate(self.slot_names[1:], start=1):
+                if not name:
+                    continue
+                if name in ids:
+                    masks[i, k] = seg == ids[name]
+                p = obs["object_poses"].get(name)
+                if p is None:
+                    raise ValueError(f"perception: 'object_poses' lacks '{name}' (tracked since t=0)")
+                p = np.asarray(p, dtype=np.float64)
+                if p.shape != (7,) or not np.isfinite(p).all():
+                    raise ValueError(f"perception: pose of '{name}' must be 7 finite numbers, got {p}")
+                pose[i, k] = pose9(p[:3], quat_wxyz_to_matrix(p[3:]), self.surface_z)
+            for k in range(S):
+                shape[i, k] = shape_descriptor(masks[i, k])
+        img = preprocess(np.stack([np.asarray(o["agentview_rgb"]) for o in obs_list]), cfg.image_size)
+        m = torch.from_numpy(masks).float()  # (N, S, C, C)
+        if C != cfg.image_size:
+            m = F.interpolate(m, size=(cfg.image_size, cfg.image_size), mode="area")
+        feat = self.vq.pooled_features(img, m).float()  # (N, S, feat_proj_dim); zero where the mask is empty
+        codes = self.vq.encode(img)  # (N, K)
+        valid = torch.from_numpy(self.valid)
+        visible = torch.from_numpy(masks.any((-1, -2))) & valid  # (N, S)
+        flags = torch.stack([valid.expand(N, S), visible, torch.zeros(N, S, dtype=torch.bool),
+                             torch.tensor(self.named).expand(N, S)], -1).float()
+        flags[:, 0, 2] = 1.0  # is robot
+        pose_t, shape_t = torch.from_numpy(pose), torch.from_numpy(shape)
+        raw = torch.cat([feat, pose_t, self.label.expand(N, S, -1), shape_t, flags], -1)  # (N, S, raw_dim)
+        raw = raw * valid[None, :, None]  # padding slots are all zeros
+        return {"raw": raw, "pose": pose_t * valid[None, :, None], "valid": valid.expand(N, S).clone(),
+                "visible": visible, "role": torch.from_numpy(self.role).long().expand(N, S).clone(),
+                "feat": feat * valid[None, :, None], "vq": codes.long()}
+
+    def frame(self, obs: dict) -> dict[str, torch.Tensor]:
+        """One frame: raw (S, raw_dim), pose (S, 9), valid (S,), visible (S,), role (S,), feat (S, feat_proj_dim),
+        vq (K,). (`addr_in` (S, addr_in_dim) is cached at reset.)"""
+        return {k: v[0] for k, v in self.frames([obs]).items()}
+
+    def describe(self) -> list[dict]:
+        """One row per slot: name, phrase, role, valid (for tables in the notebook)."""
+        return [{"slot": k, "instance": n or "(padding)", "phrase": p, "role": ["robot", "object", "padding"][r],
+                 "named": nm} for k, (n, p, r, nm) in enumerate(zip(self.slot_names, self.slot_phrases, self.role,
+                                                                     self.named, strict=True))]
+
+
+__all__ = ["EpisodePerception", "LanguageError", "raw_slot_layout", "shape_descriptor", "pose9", "rot6d",
+           "rot6d_to_matrix", "quat_wxyz_to_matrix", "axisangle_to_matrix", "normalize_position", "FLAGS"]

@@ -170,7 +170,7 @@ class LiberoEnv:
                   control_freq=20, hard_reset=False, ignore_done=True, horizon=100_000)
         if self.cameras:
             kw.update(has_offscreen_renderer=True, use_camera_obs=True, camera_names=[AGENTVIEW, WRIST],
-                      camera_heights=c, camera_widths=c, camera_segmentations=["instance", None])
+                      camera_heights=c, camera_widths=c, camera_segmentations=[["instance"], None])
         else:
             kw.update(has_offscreen_renderer=False, use_camera_obs=False)
         return kw

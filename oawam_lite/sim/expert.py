@@ -1,0 +1,375 @@
+"""Scripted expert on privileged state: the kit's source of demonstrations (design.md §4).
+
+The paper trains on LIBERO's human demonstrations (§4); they cannot be fetched offline,
+so the kit writes its own with this expert. It reads privileged simulator state (object
+collision geometry, fixture sites, the BDDL goal) and emits OSC_POSE delta actions
+(dx, dy, dz in [-1, 1] x 5 cm, drot in [-1, 1] x 0.5 rad, gripper -1 open / +1 close),
+the same action space a policy uses.
+
+What made it work (design.md §4): plan from the collision geometry's vertices in the
+world frame (body frames are rotated), wait for objects to settle after a reset, choose
+among several grasp yaws the one whose fingers clear neighbouring objects, and lower the
+object inside the container's `contain_region` before opening.
+
+A plan is a sequence of primitives (generators yielding actions); `ScriptedExpert.act()`
+advances it one step. `success_table` measures the expert per task over seeds.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..config import SUITE_MAX_STEPS, Config
+
+POS_SCALE = 0.05  # m per unit action (robosuite OSC_POSE output_max)
+ROT_SCALE = 0.5  # rad per unit action
+OPEN, CLOSE = -1.0, 1.0
+MAX_OPENING = 0.075  # widest object extent the Panda hand can close across (m)
+
+
+@dataclass(frozen=True)
+class ExpertParams:
+    """Gains and clearances of the scripted expert (metres, steps at 20 Hz)."""
+
+    settle_steps: int = 15  # wait after reset for objects to fall and settle
+    kp_pos: float = 1.6  # action = kp * error / POS_SCALE
+    kp_rot: float = 1.5
+    v_max: float = 1.0  # |action| cap while moving freely
+    v_carry: float = 0.7  # cap while carrying an object
+    hover: float = 0.08  # approach height above an object's top
+    grip_steps: int = 12  # steps to close or open the gripper
+    grasp_depth: float = 0.035  # grasp this far below a tall object's top
+    min_grasp_height: float = 0.012  # grip site at least this far above an object's bottom
+    release_clearance: float = 0.025  # object bottom this far above a region's floor at release
+    tol: float = 0.008  # position tolerance of a waypoint
+    max_wait: int = 60  # step cap of one waypoint
+
+
+# ---------------------------------------------------------------------------------- geometry
+def _geom_points(m, d, g: int) -> np.ndarray:
+    """World-frame points of one collision geom: box corners, mesh vertices, or a cylinder hull."""
+    import mujoco
+
+    pos, mat, size = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3), m.geom_size[g]
+    t = m.geom_type[g]
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        s = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        local = s * size
+    elif t == mujoco.mjtGeom.mjGEOM_MESH:
+        mid = m.geom_dataid[g]
+        a, n = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+        local = m.mesh_vert[a:a + n].astype(float)
+        if n > 400:
+            local = local[:: n // 400 + 1]
+    elif t in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+        ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+        r, h = size[0], size[1] + (size[0] if t == mujoco.mjtGeom.mjGEOM_CAPSULE else 0)
+        ring = np.stack([r * np.cos(ang), r * np.sin(ang)], 1)
+        local = np.concatenate([np.c_[ring, np.full(12, -h)], np.c_[ring, np.full(12, h)]])
+    elif t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        s = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        local = s * size[0]
+    else:
+        local = np.zeros((1, 3))
+    return pos + local @ mat.T
+
+
+def body_subtree(m, root: int) -> list[int]:
+    """Body ids of `root` and all its descendants."""
+    out = []
+    for b in range(m.nbody):
+        a = b
+        while a not in (0, root):
+            a = m.body_parentid[a]
+        if a == root:
+            out.append(b)
+    return out
+
+
+def object_points(env, name: str) -> np.ndarray:
+    """(P, 3) world points of `name`'s collision geoms (its whole body subtree)."""
+    m, d = env.sim.model._model, env.sim.data._data
+    raw = env.raw
+    obj = raw.objects_dict.get(name) or raw.fixtures_dict.get(name)
+    root = m.body(obj.root_body).id
+    bodies = set(body_subtree(m, root))
+    pts = [_geom_points(m, d, g) for g in range(m.ngeom)
+           if m.geom_bodyid[g] in bodies and m.geom_contype[g] + m.geom_conaffinity[g] > 0]
+    if not pts:  # visual-only objects: use every geom
+        pts = [_geom_points(m, d, g) for g in range(m.ngeom) if m.geom_bodyid[g] in bodies]
+    return np.concatenate(pts)
+
+
+def xy_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre (2,), principal axes (2, 2) rows major/minor, extents (2,) of points' xy footprint."""
+    xy = points[:, :2]
+    mu = xy.mean(0)
+    cov = np.cov((xy - mu).T) + 1e-9 * np.eye(2)
+    w, v = np.linalg.eigh(cov)
+    axes = v[:, ::-1].T  # major first
+    proj = (xy - mu) @ axes.T
+    lo, hi = proj.min(0), proj.max(0)
+    centre = mu + ((lo + hi) / 2) @ axes
+    return centre, axes, hi - lo
+
+
+def site_box(env, site: str) -> tuple[np.ndarray, np.ndarray]:
+    """(centre (3,), world half-extents (3,)) of a site, as LIBERO's `in_box` treats it."""
+    m, d = env.sim.model._model, env.sim.data._data
+    sid = m.site(site).id
+    mat = d.site_xmat[sid].reshape(3, 3)
+    return np.array(d.site_xpos[sid]), np.abs(mat @ m.site_size[sid])
+
+
+def _wrap_half_pi(a: float) -> float:
+    """Angle difference of two undirected axes, in (-pi/2, pi/2]."""
+    return (a + np.pi / 2) % np.pi - np.pi / 2
+
+
+# ---------------------------------------------------------------------------------- the expert
+class ScriptedExpert:
+    """Privileged-state expert for one LiberoEnv episode. Call `act()` once per step."""
+
+    def __init__(self, env, params: ExpertParams | None = None) -> None:
+        self.env = env
+        self.p = params or ExpertParams()
+        self.goal = [tuple(g) for g in env.raw.parsed_problem["goal_state"]]
+        self.plan = self._make_plan()
+        self.done = False
+        self.failed_reason = ""
+        m = env.sim.model._model
+        self._hand = m.body(env.raw.robots[0].robot_model.eef_name).id
+        self._grip_site = env.raw.robots[0].eef_site_id
+        self._fingers = [m.body("gripper0_leftfinger").id, m.body("gripper0_rightfinger").id]
+        self._gen = self._run()
+
+    # ------------------------------------------------------------ state readers
+    def ee(self) -> np.ndarray:
+        return np.array(self.env.sim.data.site_xpos[self._grip_site])
+
+    def finger_axis_angle(self) -> float:
+        d = self.env.sim.data
+        v = d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]
+        return float(np.arctan2(v[1], v[0]))
+
+    def gripper_width(self) -> float:
+        d = self.env.sim.data
+        return float(np.linalg.norm(d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]))
+
+    # ------------------------------------------------------------ control law
+    def _rot_action(self, yaw: float | None) -> np.ndarray:
+        """Keep the hand pointing down; turn the finger axis to `yaw` (undirected)."""
+        z = self.env.sim.data.xmat[self._hand].reshape(3, 3)[:, 2]
+        tilt = np.cross(z, np.array([0.0, 0.0, -1.0]))
+        s = np.linalg.norm(tilt)
+        err = tilt / s * np.arcsin(min(s, 1.0)) if s > 1e-9 else np.zeros(3)
+        if yaw is not None:
+            err[2] += _wrap_half_pi(yaw - self.finger_axis_angle())
+        return np.clip(self.p.kp_rot * err / ROT_SCALE, -1, 1)
+
+    def _action(self, target: np.ndarray, yaw: float | None, grip: float, vmax: float) -> np.ndarray:
+        dpos = np.clip(self.p.kp_pos * (target - self.ee()) / POS_SCALE, -vmax, vmax)
+        return np.concatenate([dpos, self._rot_action(yaw), [grip]])
+
+    # ------------------------------------------------------------ primitives (generators)
+    def wait(self, n: int, grip: float) -> Iterator[np.ndarray]:
+        for _ in range(n):
+            yield np.array([0, 0, 0, 0, 0, 0, grip], float)
+
+    def move(self, target, yaw=None, grip=OPEN, vmax=None, tol=None, max_steps=None) -> Iterator[np.ndarray]:
+        target = np.asarray(target, float)
+        tol = tol or self.p.tol
+        for _ in range(max_steps or self.p.max_wait):
+            e = target - self.ee()
+            yaw_ok = yaw is None or abs(_wrap_half_pi(yaw - self.finger_axis_angle())) < 0.05
+            if np.linalg.norm(e) < tol and yaw_ok:
+                return
+            yield self._action(target, yaw, grip, vmax or self.p.v_max)
+
+    def grip(self, value: float) -> Iterator[np.ndarray]:
+        ee = self.ee()
+        for _ in range(self.p.grip_steps):
+            a = self._action(ee, None, value, 0.3)
+            yield a
+
+    # ------------------------------------------------------------ grasp planning
+    def plan_grasp(self, name: str) -> tuple[np.ndarray, float, np.ndarray]:
+        """(grasp position (3,), finger-axis yaw, object points) for picking `name`."""
+        env, p = self.env, self.p
+        pts = object_points(env, name)
+        top, bottom = pts[:, 2].max(), pts[:, 2].min()
+        gz = max(bottom + p.min_grasp_height, top - p.grasp_depth)
+        # for bowls and other hollow objects, grasp the rim: a point on the footprint's edge
+        centre, axes, ext = xy_frame(pts)
+        others = [object_points(env, o) for o in list(env.raw.objects_dict) if o != name]
+        others = np.concatenate(others) if others else np.zeros((0, 3))
+        near = others[(others[:, 2] > gz - 0.03) & (others[:, 2] < gz + 0.12)]
+        best, best_score = None, -np.inf
+        major = np.arctan2(axes[0, 1], axes[0, 0])
+        for k, dyaw in enumerate([0.0, 0.35, -0.35, 0.7, -0.7, np.pi / 2]):
+            yaw = major + np.pi / 2 + dyaw  # finger axis across the minor extent first
+            u = np.array([np.cos(yaw), np.sin(yaw)])
+            proj = (pts[:, :2] - centre) @ u
+            width = proj.max() - proj.min()
+            if width > MAX_OPENING:
+                continue
+            fingers = centre + np.outer([proj.min() - 0.012, proj.max() + 0.012], u)
+            clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
+            score = min(clear, 0.06) - 0.01 * k - 0.2 * width
+            if score > best_score:
+                best, best_score = yaw, score
+        if best is None:  # too wide every way: grasp across the minor axis at the edge
+            best = major + np.pi / 2
+        return np.array([centre[0], centre[1], gz]), float(best), pts
+
+    # ------------------------------------------------------------ plans
+    def _make_plan(self) -> list[tuple]:
+        plan = []
+        for g in self.goal:
+            pred = g[0].lower()
+            if pred in ("in", "on") and len(g) == 3:
+                plan.append(("pick_place", g[1], g[2], pred))
+            else:
+                plan.append(("unsupported", *g))
+        return plan
+
+    def supported(self) -> bool:
+        return all(step[0] != "unsupported" for step in self.plan)
+
+    def _run(self) -> Iterator[np.ndarray]:
+        yield from self.wait(self.p.settle_steps, OPEN)
+        for step in self.plan:
+            if step[0] == "pick_place":
+                yield from self.pick_place(step[1], step[2], step[3])
+            else:
+                self.failed_reason = f"unsupported goal {step[1:]}"
+                return
+        yield from self.wait(10, OPEN)
+
+    def _target_place(self, target: str, pred: str, held_pts: np.ndarray, grip_z: float):
+        """(xy (2,), release z of the grip site, clearance z) for putting the held object in/on `target`."""
+        env, p = self.env, self.p
+        below = grip_z - held_pts[:, 2].min()  # grip site height above the held object's bottom
+        m = env.sim.model._model
+        names = [m.site(i).name for i in range(m.nsite)]
+        if target in names:
+            c, half = site_box(env, target)
+            floor = c[2] - half[2] if pred == "in" else c[2]
+            owner = target.split("_")[0]
+            surround = [o for o in list(env.raw.objects_dict) + list(env.raw.fixtures_dict) if target.startswith(o)]
+            rim = max([object_points(env, o)[:, 2].max() for o in surround] or [floor]) if owner else floor
+            return c[:2], floor + below + p.release_clearance, max(rim, floor) + below + 0.04
+        pts = object_points(env, target)
+        centre, _, _ = xy_frame(pts)
+        top = pts[:, 2].max()
+        return centre, top + below + 0.01, top + below + 0.04
+
+    def pick_place(self, obj: str, target: str, pred: str) -> Iterator[np.ndarray]:
+        p = self.p
+        for attempt in range(3):
+            g, yaw, pts = self.plan_grasp(obj)
+            z0 = pts[:, 2].min()
+            hover = np.r_[g[:2], pts[:, 2].max() + p.hover]
+            yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], hover[2])], yaw, OPEN, max_steps=30)
+            yield from self.move(hover, yaw, OPEN)
+            yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
+            yield from self.grip(CLOSE)
+            xy, release_z, clear_z = self._target_place(target, pred, pts, g[2])
+            lift = np.r_[g[:2], max(clear_z, g[2] + 0.08)]
+            yield from self.move(lift, yaw, CLOSE, vmax=p.v_carry, max_steps=40)
+            if object_points(self.env, obj)[:, 2].min() > z0 + 0.03:
+                break
+            yield from self.grip(OPEN)
+            yield from self.move(np.r_[g[:2], g[2] + 0.1], yaw, OPEN, max_steps=20)
+        else:
+            self.failed_reason = f"could not lift {obj}"
+            return
+        xy, release_z, clear_z = self._target_place(target, pred, object_points(self.env, obj), self.ee()[2])
+        yield from self.move(np.r_[xy, clear_z], yaw, CLOSE, vmax=p.v_carry, max_steps=80)
+        yield from self.move(np.r_[xy, release_z], yaw, CLOSE, vmax=0.4, max_steps=40)
+        yield from self.grip(OPEN)
+        yield from self.move(np.r_[xy, clear_z + 0.05], yaw, OPEN, max_steps=20)
+
+    # ------------------------------------------------------------ public
+    def act(self) -> np.ndarray | None:
+        """The next action, or None when the plan is finished."""
+        if self.done:
+            return None
+        try:
+            return next(self._gen)
+        except StopIteration:
+            self.done = True
+            return None
+
+
+def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | None = None,
+                params: ExpertParams | None = None, record=None) -> dict:
+    """Reset `env` (sampled with `seed`, or a fixed `init_state`) and run the expert.
+
+    `record(obs, action)` is called before every step (demo writing). Returns
+    {success, steps, reason}. The episode stops at success (after 5 more steps so the
+    scene is at rest), at the end of the plan, or at `max_steps`.
+    """
+    obs = env.reset(init_state=init_state, seed=seed)
+    expert = ScriptedExpert(env, params)
+    max_steps = max_steps or SUITE_MAX_STEPS.get(env.suite, 400) + 100
+    t, succ_at = 0, None
+    while t < max_steps:
+        a = expert.act()
+        if a is None:
+            break
+        if record is not None:
+            record(obs, a)
+        obs, _, done, _ = env.step(a)
+        t += 1
+        if done and succ_at is None:
+            succ_at = t
+        if succ_at is not None and t >= succ_at + 5:
+            break
+    success = bool(env.check_success())
+    reason = "" if success else (expert.failed_reason or ("timeout" if t >= max_steps else "plan ended"))
+    return dict(success=success, steps=t, reason=reason, obs=obs)
+
+
+def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Sequence[int] | None = None,
+                  out_csv: Path | None = None, seed0: int = 10_000):
+    """The expert's success per (suite, task, seed), sampled initial states, no cameras.
+
+    Seeds are `seed0 + k` (k < n_seeds), disjoint from the demo seeds' default range.
+    Prints one summary line per task and saves the table to `out_csv`.
+    """
+    import pandas as pd
+
+    from .env import LiberoEnv, task_names
+
+    if isinstance(suites, str):
+        suites = [suites]
+    rows = []
+    for suite in suites:
+        ids = list(tasks) if tasks is not None else list(range(len(task_names(suite))))
+        for tid in ids:
+            env = LiberoEnv(suite, tid, cfg, cameras=False)
+            try:
+                t0 = time.time()
+                for k in range(n_seeds):
+                    r = run_episode(env, seed=seed0 + k)
+                    rows.append(dict(suite=suite, task_id=tid, task=env.task_name, seed=seed0 + k,
+                                     success=int(r["success"]), steps=r["steps"], reason=r["reason"]))
+                sub = [r for r in rows if r["suite"] == suite and r["task_id"] == tid]
+                rate = np.mean([r["success"] for r in sub])
+                print(f"{suite:15s} {tid:2d} {env.task_name[:70]:70s} {rate * 100:5.1f}% "
+                      f"({sum(r['success'] for r in sub)}/{len(sub)}) {np.mean([r['steps'] for r in sub]):.0f} steps "
+                      f"{(time.time() - t0) / max(n_seeds, 1):.1f} s/ep", flush=True)
+            finally:
+                env.close()
+    df = pd.DataFrame(rows)
+    if out_csv is not None:
+        out_csv = Path(out_csv)
+        out_csv.parent.mkdir(parents=True, exist_ok=True)
+        df.to_csv(out_csv, index=False)
+    return df

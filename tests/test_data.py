@@ -4,8 +4,7 @@ import h5py
 import numpy as np
 import pytest
 
-from oawam_lite.data import (DatasetError, demo_files, list_demos, merge_demo_files, read_demo,
-                             write_demo_file)
+from oawam_lite.data import DatasetError, demo_files, list_demos, merge_demo_files, read_demo, write_demo_file
 
 
 def fake_episode(n=5, c=8, m=3, seed=0):

@@ -271,7 +271,7 @@ class ScriptedExpert:
 
     def pick_place(self, obj: str, target: str, pred: str) -> Iterator[np.ndarray]:
         p = self.p
-        for attempt in range(3):
+        for _attempt in range(3):
             g, yaw, pts = self.plan_grasp(obj)
             z0 = pts[:, 2].min()
             hover = np.r_[g[:2], pts[:, 2].max() + p.hover]

@@ -107,6 +107,14 @@ FAKE_BDDL = {"language": "pick up the ketchup and place it in the basket",
              "obj_of_interest": ("ketchup_1", "basket_1"), "goal": (("in", "ketchup_1", "basket_1_contain_region"),)}
 
 
+def _draw_box(img: np.ndarray, seg: np.ndarray, xy: np.ndarray, k: int, h: int, color: np.ndarray) -> None:
+    """Paint instance k as a square of half-width h at world xy (x -> row, y -> column) in img and seg."""
+    C = img.shape[0]
+    u, v = int((xy[1] + 0.5) * C), int((xy[0] + 0.5) * C)
+    seg[max(v - h, 0):v + h, max(u - h, 0):u + h] = k
+    img[max(v - h, 0):v + h, max(u - h, 0):u + h] = color
+
+
 def fake_episode(cfg: Config, n_frames: int = 8, seed: int = 0, n_objects: int = 4) -> dict:
     """A synthetic episode in the simulator's obs format (docs/interfaces.md), no simulator needed.
 
@@ -123,7 +131,6 @@ def fake_episode(cfg: Config, n_frames: int = 8, seed: int = 0, n_objects: int =
     xy = rng.uniform(-0.35, 0.35, (n_objects, 2))
     xy[1] = [0.0, 0.3]  # basket
     colors = rng.integers(30, 255, (n_objects + 1, 3))
-    ee = np.array([-0.15, 0.0, 0.3])
     obs, acts = [], []
     for t in range(n_frames):
         a = t / max(n_frames - 1, 1)
@@ -134,14 +141,9 @@ def fake_episode(cfg: Config, n_frames: int = 8, seed: int = 0, n_objects: int =
         seg = np.zeros((C, C), np.int32)
         half = max(C // 16, 1)
 
-        def draw(p, k, h):
-            u, v = int((p[1] + 0.5) * C), int((p[0] + 0.5) * C)  # y -> column, x -> row
-            seg[max(v - h, 0):v + h, max(u - h, 0):u + h] = k
-            img[max(v - h, 0):v + h, max(u - h, 0):u + h] = colors[min(k - 1, n_objects)]
-
         for k in range(n_objects - 1, -1, -1):
-            draw(pos[k], k + 1, half * (2 if k == 1 else 1))
-        draw(ee_t[:2] + np.array([0.05, 0.0]), n_objects + 2, half // 2 + 1)
+            _draw_box(img, seg, pos[k], k + 1, half * (2 if k == 1 else 1), colors[k])
+        _draw_box(img, seg, ee_t[:2] + np.array([0.05, 0.0]), n_objects + 2, half // 2 + 1, colors[n_objects])
         quat = np.array([np.cos(0.1 * t), 0.0, 0.0, np.sin(0.1 * t)])
         poses = {n: np.concatenate([[pos[k, 0], pos[k, 1], 0.05], quat if k == 0 else [1, 0, 0, 0]])
                  for k, n in enumerate(names)}

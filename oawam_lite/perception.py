@@ -116,7 +116,8 @@ def _hull_area(points: np.ndarray) -> float:
     def half(seq):
         h: list = []
         for p in seq:
-            while len(h) >= 2 and np.cross(h[-1] - h[-2], p - h[-2]) <= 0:
+            while len(h) >= 2 and ((h[-1][0] - h[-2][0]) * (p[1] - h[-2][1])
+                                   - (h[-1][1] - h[-2][1]) * (p[0] - h[-2][0])) <= 0:
                 h.pop()
             h.append(p)
         return h
@@ -147,7 +148,11 @@ def shape_descriptor(mask: np.ndarray) -> np.ndarray:
     major, minor = 2 * np.sqrt(max(tr / 2 + disc, 0.0)), 2 * np.sqrt(max(tr / 2 - disc, 0.0))
     area = len(xs) / (C * C)
     # convexity: pixel area over the convex-hull area of the pixels' corners (1 for a rectangle)
-    corners = np.concatenate([np.stack([xs + dx, ys + dy], 1) for dx in (0, 1) for dy in (0, 1)])
+    rows = np.unique(ys)  # the hull only needs each row's leftmost and rightmost pixel corners
+    left = np.array([xs[ys == r].min() for r in rows])
+    right = np.array([xs[ys == r].max() + 1 for r in rows])
+    corners = np.concatenate([np.stack([left, rows], 1), np.stack([left, rows + 1], 1),
+                              np.stack([right, rows], 1), np.stack([right, rows + 1], 1)])
     convexity = len(xs) / max(_hull_area(corners), 1.0)
     out = [cx, cy, *bbox, mu20, mu02, mu11, np.cos(theta2), np.sin(theta2), major, minor, area, convexity]
     return np.asarray(out, dtype=np.float32)

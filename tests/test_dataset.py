@@ -1,0 +1,184 @@
+"""Tests of App. B data handling: normalization fitted on train only, samples with padding masks, the batch."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from oawam_lite.config import get_config
+from oawam_lite.dataset import (
+    BATCH_KEYS,
+    SampleDataset,
+    collate,
+    fake_episode,
+    fit_stats,
+    make_sample,
+    normalize_action,
+    normalize_state,
+    online_batch,
+    perceive_episode,
+    split_episodes,
+    unnormalize_action,
+    write_cache,
+)
+from oawam_lite.language import LabelEncoder
+from oawam_lite.perception import EpisodePerception
+from oawam_lite.vocab import vocab_layout
+from oawam_lite.vq import LiteVQ
+
+N_EP, N_FR = 10, 9
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    cfg = get_config("debug")
+    per = EpisodePerception(cfg, LiteVQ(cfg).eval(), LabelEncoder(cfg, backend="learned"))
+    eps = []
+    for s in range(N_EP):
+        fe = fake_episode(cfg, N_FR, seed=s)
+        ep = perceive_episode(per, fe["obs"], bddl=fe["bddl"])
+        acts = fe["actions"].copy()
+        acts[:, :6] += 0.1 * s  # episodes differ, so the split matters for the statistics
+        ep.update(actions=acts, instruction=fe["instruction"], key=f"fake_{s:02d}")
+        eps.append(ep)
+    root = write_cache(cfg, eps, tmp_path_factory.mktemp("cache"))
+    return cfg, root, eps
+
+
+def test_split_by_episode_and_stats_fitted_on_train_only(cache):
+    cfg, root, eps = cache
+    index = json.loads((root / "index.json").read_text())
+    split = {e["key"]: e["split"] for e in index["episodes"]}
+    assert list(split.values()).count("val") == 1 and split == split_episodes([e["key"] for e in eps], cfg.seed)
+    stats = json.loads((root / "stats.json").read_text())
+    train = [e for e in eps if split[e["key"]] == "train"]
+    expect = fit_stats([e["actions"] for e in train], [e["state"] for e in train])
+    assert np.allclose(stats["action_p01"], expect["action_p01"]) and np.allclose(stats["action_p99"], expect["action_p99"])
+    everything = fit_stats([e["actions"] for e in eps], [e["state"] for e in eps])
+    assert not np.allclose(stats["action_p99"], everything["action_p99"])  # the val episode did not leak in
+    assert sorted(stats["episodes"]) == sorted(e["key"] for e in train) and stats["fitted_on"] == "train"
+    tr, va = SampleDataset(cfg, "train", root), SampleDataset(cfg, "val", root)
+    assert len(tr) == (N_EP - 1) * N_FR and len(va) == N_FR and va.stats == tr.stats
+
+
+def test_action_normalization_app_b():
+    rng = np.random.default_rng(0)
+    a = rng.normal(0, 1, (2000, 7))
+    st = fit_stats([a], [a])
+    n = normalize_action(a, st)
+    assert n.min() >= -1 and n.max() <= 1
+    assert set(np.unique(n[:, 6]).tolist()) == {-1.0, 1.0}  # gripper binarized
+    lo, hi = np.array(st["action_p01"]), np.array(st["action_p99"])
+    assert np.isclose((n[:, :6] == 1).mean(), 0.01, atol=0.005)  # the top 1% is clipped
+    inside = ((a[:, :6] >= lo) & (a[:, :6] <= hi)).all(1)
+    back = unnormalize_action(n, st)
+    assert np.allclose(back[inside, :6], a[inside, :6], atol=1e-5)
+    assert np.array_equal(back[:, 6], np.where(a[:, 6] >= 0, 1.0, -1.0))
+    assert normalize_state(a[:3], st).shape == (3, 7)
+    with pytest.raises(ValueError, match="NaN"):
+        normalize_action(np.full((1, 7), np.nan), st)
+    with pytest.raises(ValueError, match="missing"):
+        normalize_action(a, None)
+
+
+def test_left_padding_at_episode_start(cache):
+    cfg, root, _ = cache
+    ds = SampleDataset(cfg, "train", root)
+    s = ds[0]  # pivot t = 0
+    T = cfg.history
+    assert s["frame_index"].tolist() == [0] * T
+    assert s["vq_mask"].tolist() == [False] * (T - 1) + [True]  # padded groups carry no world / VQ loss
+    assert not s["world_mask"][: T - 1].any() and s["world_mask"][-1].sum() == s["slot_valid"][1:].sum()
+    assert not s["world_mask"][:, 0].any()  # the robot slot is never a world target
+    assert (s["past_actions"] == 0).all()
+    assert np.array_equal(s["slot_raw"][0], s["slot_raw"][-1])  # padded with the first frame
+    s2 = ds[2]
+    assert s2["frame_index"].tolist() == [0, 0, 1, 2] and s2["vq_mask"].tolist() == [False, True, True, True]
+    ep = ds.episodes[0]
+    acts = normalize_action(ep["actions"], ds.stats)
+    assert np.allclose(s2["past_actions"], [np.zeros(7), acts[0], acts[1]])
+
+
+def test_right_padding_of_the_chunk(cache):
+    cfg, root, _ = cache
+    ds = SampleDataset(cfg, "train", root)
+    t = N_FR - 3
+    s = ds[t]
+    H = cfg.chunk
+    assert s["action_mask"].tolist() == [True] * 3 + [False] * (H - 3)
+    acts = normalize_action(ds.episodes[0]["actions"], ds.stats)
+    assert np.allclose(s["actions"][:3], acts[t:]) and np.allclose(s["actions"][3:], acts[-1])  # terminal action
+    last = ds[N_FR - 1]
+    assert not last["vq_mask"][-1] and not last["world_mask"][-1].any()  # no next frame after the last one
+    assert np.array_equal(last["vq_target"][-2], ds.episodes[0]["vq"][N_FR - 1])
+
+
+def test_collate_matches_the_batch_contract(cache):
+    cfg, root, _ = cache
+    ds = SampleDataset(cfg, "train", root)
+    b = collate([ds[i] for i in (0, 5, 11)])
+    assert set(b) == set(BATCH_KEYS)
+    B, T, S, L, K, H = 3, cfg.history, cfg.n_slots, b["input_ids"].shape[1], cfg.n_codes, cfg.chunk
+    spec = {"input_ids": ((B, L), torch.long), "token_type": ((B, L), torch.long), "position_ids": ((B, L), torch.long),
+            "attn_mask": ((B, L, L), torch.bool), "slot_raw": ((B, T, S, cfg.raw_dim), torch.float32),
+            "slot_addr_in": ((B, S, cfg.addr_in_dim), torch.float32), "slot_valid": ((B, S), torch.bool),
+            "slot_role": ((B, S), torch.long), "slot_pose": ((B, T, S, 9), torch.float32),
+            "frame_index": ((B, T), torch.long), "world_cnt": ((B, T, S, cfg.cnt_dim), torch.float32),
+            "world_pose": ((B, T, S, 9), torch.float32), "world_mask": ((B, T, S), torch.bool),
+            "vq_target": ((B, T, K), torch.long), "vq_mask": ((B, T), torch.bool), "actions": ((B, H, 7), torch.float32),
+            "action_mask": ((B, H), torch.bool), "role_target": ((B, 2), torch.long),
+            "distractor_mask": ((B, S), torch.bool)}
+    for k, (shape, dtype) in spec.items():
+        assert tuple(b[k].shape) == shape and b[k].dtype == dtype, k
+    assert b["slot_valid"][:, 0].all()
+    # padded slots are masked as keys in the attention mask
+    vl = vocab_layout(cfg)
+    n_slot_rows = int((b["input_ids"][0] == vl.slot).sum())
+    assert n_slot_rows == T * S
+
+
+def test_online_batch_equals_training_batch(cache):
+    cfg, root, _ = cache
+    ds = SampleDataset(cfg, "train", root)
+    k, t = 0, 5
+    ep = ds.episodes[k]
+    s = make_sample(cfg, ep, t, ds.stats, ep["text_ids"])
+    acts = normalize_action(ep["actions"], ds.stats)
+    fidx = s["frame_index"].tolist()
+    frames = [{"raw": ep["raw"][i].astype(np.float32), "pose": ep["pose"][i], "valid": ep["valid"], "role": ep["role"],
+               "vq": ep["vq"][i]} for i in fidx]
+    hist = {"frames": frames, "frame_index": fidx, "past_actions": acts[t - 3:t], "state": ep["state"][t],
+            "instruction": "pick up the ketchup and place it in the basket", "addr_in": ep["addr_in"],
+            "role_target": ep["role_target"], "distractor_mask": ep["distractor_mask"]}
+    live = online_batch(cfg, hist, ds.stats)
+    train = collate([s], cfg)
+    for key in ("input_ids", "token_type", "position_ids", "attn_mask", "slot_raw", "slot_addr_in", "slot_valid",
+                "slot_role", "slot_pose", "frame_index", "role_target", "distractor_mask"):
+        assert torch.equal(live[key], train[key]), key
+    assert not live["action_mask"].any() and not live["world_mask"].any()
+    with pytest.raises(ValueError, match="frames"):
+        online_batch(cfg, {**hist, "frames": frames[:2]}, ds.stats)
+
+
+def test_model_consumes_the_batch(cache):
+    from oawam_lite.model import OAWAM
+
+    cfg, root, _ = cache
+    ds = SampleDataset(cfg, "train", root)
+    torch.manual_seed(0)
+    _, losses = OAWAM(cfg)(collate([ds[i] for i in (1, 7)]))
+    assert torch.isfinite(losses["total"])
+
+
+def test_fake_episode_obs_format():
+    cfg = get_config("debug")
+    ep = fake_episode(cfg, 3, seed=0)
+    o = ep["obs"][0]
+    C = cfg.camera_size
+    assert o["agentview_rgb"].shape == (C, C, 3) and o["agentview_rgb"].dtype == np.uint8
+    assert o["seg"].shape == (C, C) and o["seg"].max() < len(o["seg_names"])
+    assert o["state"].shape == (7,) and all(p.shape == (7,) for p in o["object_poses"].values())
+    assert ep["actions"].shape == (3, 7)

@@ -23,8 +23,17 @@ import torch.nn as nn
 
 from . import losses as L
 from .config import Config
-from .heads import FlowActionHead, RoleAttention, WorldHead, interpolate, mean_pool, mlp2, sinusoidal, vq_logits
-from .heads import vq_token_weights
+from .heads import (
+    FlowActionHead,
+    RoleAttention,
+    WorldHead,
+    interpolate,
+    mean_pool,
+    mlp2,
+    sinusoidal,
+    vq_logits,
+    vq_token_weights,
+)
 from .sequence import scatter_slots
 from .trunk import Trunk, chameleon_state_dict, relative_se3
 from .vocab import TokenType, vocab_layout

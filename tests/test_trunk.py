@@ -5,13 +5,12 @@ import math
 
 import pytest
 import torch
+from helpers_model import make_batch, random_pose
 
 from oawam_lite.config import get_config, variant
 from oawam_lite.sequence import build_sequence
-from oawam_lite.trunk import Trunk, chameleon_state_dict, matrix_to_axis_angle, relative_se3, rot6d_to_matrix
+from oawam_lite.trunk import Trunk, matrix_to_axis_angle, relative_se3, rot6d_to_matrix
 from oawam_lite.vocab import TokenType, vocab_layout
-
-from helpers_model import make_batch, random_pose
 
 
 def _setup(name="V0", se3=False, seed=0):
@@ -42,7 +41,7 @@ def test_slot_keys_ignore_content_at_every_layer_v0(se3):
     with torch.no_grad():
         _, a = _run(trunk, b, x, slot, addr)
         _, c = _run(trunk, b, _perturb_content(cfg, x, slot), slot, addr)
-    for la, lc in zip(a["keys"], c["keys"]):  # (B, nh, L, hd)
+    for la, lc in zip(a["keys"], c["keys"], strict=True):  # (B, nh, L, hd)
         ka, kc = la.transpose(1, 2)[slot], lc.transpose(1, 2)[slot]
         assert (ka - kc).abs().max() <= 1e-6
     # ... while the content did change the slot rows' residual stream and the values

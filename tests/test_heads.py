@@ -69,7 +69,8 @@ def _learn_toy():
     torch.manual_seed(0)
     cfg = dataclasses.replace(get_config("debug"), act_cond_dim=16, flow_width=128, flow_blocks=3, tau_dim=32)
     head = FlowActionHead(cfg, horizon=1, action_dim=2, in_dim=4)
-    opt = torch.optim.Adam(head.parameters(), lr=2e-3)
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=3e-3, total_steps=400, pct_start=0.1)
     g = torch.Generator().manual_seed(0)
     test = toy_2d(1000, torch.Generator().manual_seed(1))
 
@@ -79,15 +80,16 @@ def _learn_toy():
 
     before = sliced_wasserstein(samples(4), test)
     for _ in range(400):
-        fm = head.training_pair(head.condition(torch.zeros(256, 4)), toy_2d(256, g)[:, None], generator=g)
+        fm = head.training_pair(head.condition(torch.zeros(512, 4)), toy_2d(512, g)[:, None], generator=g)
         loss = ((fm["v"] - fm["target"]) ** 2).sum(-1).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
     s4, s8 = samples(4), samples(8)
     after = sliced_wasserstein(s4, test)
     floor = sliced_wasserstein(toy_2d(1000, torch.Generator().manual_seed(3)), test)  # two data draws
-    assert after < 0.4 and after < 0.6 * before, (before, after, floor)
+    assert after < 0.35 and after < 0.6 * before, (before, after, floor)
     assert sliced_wasserstein(s4, s8) < 0.15
 
 

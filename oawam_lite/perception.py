@@ -344,3 +344,18 @@ class EpisodePerception:
 
 __all__ = ["EpisodePerception", "LanguageError", "raw_slot_layout", "shape_descriptor", "pose9", "rot6d",
            "rot6d_to_matrix", "quat_wxyz_to_matrix", "axisangle_to_matrix", "normalize_position", "FLAGS"]
+
+
+# ---- notebook 02 exercises ----------------------------------------------------------------------
+def _register_exercises() -> None:
+    from .exercises import exercise
+
+    @exercise("02.shape_area", "The 15-d shape descriptor of a 4x8-pixel rectangle in a 16x16 mask: what is its area entry?",
+              tol=1e-6)
+    def _shape_area() -> float:
+        m = np.zeros((16, 16), bool)
+        m[4:8, 2:10] = True
+        return float(shape_descriptor(m)[13])
+
+
+_register_exercises()

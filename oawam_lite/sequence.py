@@ -294,3 +294,28 @@ def scatter_slots(embeds: torch.Tensor, input_ids: torch.Tensor, slot_emb: torch
     if n != B * T * S:
         raise ValueError(f"scatter_slots: {n} <slot> placeholders but slot_emb holds {B}x{T}x{S} = {B * T * S}")
     return embeds.masked_scatter(is_slot[..., None], slot_emb.to(embeds.dtype).reshape(B * T * S, D))
+
+
+# ---- notebook 02 exercises ----------------------------------------------------------------------
+def _register_exercises() -> None:
+    from .exercises import exercise
+
+    @exercise("02.seq_len", "Paper preset (T=4, 17 slots, 256 codes, 38 text tokens): how long is the sequence L?")
+    def _seq_len() -> int:
+        from .config import get_config
+
+        return sequence_length(get_config("paper"))
+
+    @exercise("02.slot_position", "Preset 'debug': which RoPE position do the slots of frame group 1 share?")
+    def _slot_position() -> int:
+        from .config import get_config
+
+        lay = sequence_layout(get_config("debug"))
+        return int(position_ids(lay)[lay.slot_pos[1, 0]])
+
+    @exercise("02.bin_of_zero", "With 256 uniform bins on [-1, 1], which bin index does the value 0.0 fall in?")
+    def _bin_of_zero() -> int:
+        return int(discretize(torch.tensor(0.0), 256))
+
+
+_register_exercises()

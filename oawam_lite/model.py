@@ -172,8 +172,11 @@ class OAWAM(nn.Module):
             _need(batch, ("vq_target", "vq_mask"))
             B, T, K = batch["vq_target"].shape
             h_vq = out["hidden"][batch["token_type"] == TokenType.VQ].view(B, T, K, -1)
-            logits = vq_logits(self.lm_head, h_vq)
-            terms["vq"] = L.vq_loss(logits, batch["vq_target"], batch["vq_mask"].bool(), self.vq_weights)
+            codes = batch["vq_target"].long()
+            if (codes < 0).any() or (codes >= self.vocab.n_codes).any():
+                raise ValueError(f"OAWAM: 'vq_target' must hold codebook indices in [0, {self.vocab.n_codes})")
+            logits = vq_logits(self.lm_head, h_vq)  # (B, T, K, V): next-frame prediction over the whole vocabulary
+            terms["vq"] = L.vq_loss(logits, self.vocab.vq_start + codes, batch["vq_mask"].bool(), self.vq_weights)
         if "alpha" in out and w["role"] > 0 and "role_target" in batch:
             terms["role"] = L.role_loss(out["alpha"], batch["role_target"])
         if w["compose"] > 0 and fm is not None:

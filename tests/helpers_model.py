@@ -50,7 +50,7 @@ def make_batch(cfg: Config, B: int = 2, seed: int = 0, n_objects: list[int] | No
         frame_index=torch.arange(T)[None].expand(B, T) * 5 + torch.arange(B)[:, None],
         world_cnt=torch.randn(B, T, S, cfg.cnt_dim, generator=g), world_pose=random_pose((B, T, S), g),
         world_mask=obj[:, None].expand(B, T, S).clone(),
-        vq_target=vl.vq_start + torch.randint(0, vl.n_codes, (B, T, K), generator=g),
+        vq_target=torch.randint(0, vl.n_codes, (B, T, K), generator=g),  # codebook indices
         vq_mask=torch.ones(B, T, dtype=torch.bool),
         actions=torch.randn(B, H, cfg.action_dim, generator=g).clamp(-1, 1), action_mask=action_mask,
         role_target=torch.tensor([[1, 2]] * B), distractor_mask=distract,

@@ -1,0 +1,297 @@
+"""Checkpoints of the three training stages (paper App. G: ckpt-stage0 -> Stage I -> Stage II).
+
+A checkpoint is a folder::
+
+    <out_dir>/
+      model.safetensors   the policy's weights (Stage II: the EMA weights, LoRA merged), fp32 or fp16
+      meta.json           preset, variant, stage, step, data statistics, config, git commit, sha256 of
+                          the weights, tensor shapes
+      train_state.pt      what exact resume needs: the live (un-merged) trainable state, optimizer,
+                          EMA shadow, RNG and sampler states (not needed to run the policy; not shipped)
+      train_log.csv       one row per step with every named loss (written by `oawam_lite.train`)
+
+Every file is written to a temporary name in the same folder and then renamed
+(`os.replace` is atomic on POSIX), so an existing checkpoint is never
+overwritten by a half-written file. `meta.json` is renamed last and carries the
+sha256 of `model.safetensors`, so a crash between the two renames, a truncated
+file or a flipped bit are all caught on load with a message naming the file.
+
+Loading refuses a checkpoint whose preset or tensor shapes do not match the
+model it is loaded into, and says which (`CheckpointError`, a `ValueError`, so
+the CLI prints it as one line).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+WEIGHTS = "model.safetensors"
+META = "meta.json"
+STATE = "train_state.pt"
+LOG = "train_log.csv"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupted, or does not fit the model / config / dataset."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# small helpers
+# ---------------------------------------------------------------------------------------------------
+def git_commit(repo: Path | None = None) -> dict:
+    """The repository's HEAD commit and whether the work tree had uncommitted changes."""
+    repo = repo or Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit or None, "dirty": dirty}
+
+
+def atomic_write(path: Path, writer: Callable[[Path], None]) -> Path:
+    """Call `writer(tmp)` on a temporary name beside `path`, then rename it onto `path`.
+
+    If `writer` raises, the temporary file is removed and `path` is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        writer(tmp)
+        with open(tmp, "rb") as f:  # make the bytes durable before the rename makes them visible
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def jsonable(x: Any) -> Any:
+    """Numbers, tensors, arrays, tuples and dataclasses -> plain JSON values (lists, floats, dicts)."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return jsonable(dataclasses.asdict(x))
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().tolist()
+    if hasattr(x, "tolist") and not isinstance(x, (str, bytes)):  # numpy arrays and scalars
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def resolve(path: Path | str) -> Path:
+    """A checkpoint folder, or any file inside it -> the folder; clear error if it is not there."""
+    p = Path(path)
+    if p.is_file():
+        p = p.parent
+    if not p.is_dir():
+        raise FileNotFoundError(f"checkpoint '{path}' does not exist")
+    if not (p / META).is_file() or not (p / WEIGHTS).is_file():
+        missing = [n for n in (WEIGHTS, META) if not (p / n).is_file()]
+        raise FileNotFoundError(f"checkpoint folder '{p}' is incomplete: missing {missing}")
+    return p
+
+
+# ---------------------------------------------------------------------------------------------------
+# save
+# ---------------------------------------------------------------------------------------------------
+def save(out_dir: Path | str, state_dict: dict[str, torch.Tensor], meta: dict, train_state: dict | None = None,
+         half: bool = False) -> Path:
+    """Write weights (+ optional resume state) and meta.json into `out_dir`; returns the folder.
+
+    `half=True` stores floating tensors as fp16 (shipping size); loading casts back to the model's dtype.
+    Order: weights, train state, then meta (which names the weights' sha256) -- each atomically.
+    """
+    from safetensors.torch import save_file
+
+    out_dir = Path(out_dir)
+    tensors = {}
+    for k, v in state_dict.items():
+        v = v.detach().to("cpu")
+        if half and v.is_floating_point():
+            v = v.to(torch.float16)
+        tensors[k] = v.contiguous().clone()  # clone: safetensors refuses tensors that share memory
+    atomic_write(out_dir / WEIGHTS, lambda tmp: save_file(tensors, str(tmp)))
+    if train_state is not None:
+        atomic_write(out_dir / STATE, lambda tmp: torch.save(train_state, tmp))
+    full_meta = {
+        "format_version": FORMAT_VERSION,
+        **jsonable(meta),
+        "dtype": "float16" if half else "float32",
+        "shapes": {k: list(v.shape) for k, v in tensors.items()},
+        "weights_sha256": _sha256(out_dir / WEIGHTS),
+        "has_train_state": train_state is not None,
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    full_meta.setdefault("git", git_commit())
+    text = json.dumps(full_meta, indent=1, sort_keys=False)
+    atomic_write(out_dir / META, lambda tmp: tmp.write_text(text))
+    return out_dir
+
+
+# ---------------------------------------------------------------------------------------------------
+# load
+# ---------------------------------------------------------------------------------------------------
+def read_meta(path: Path | str) -> dict:
+    """meta.json of a checkpoint; a corrupted JSON raises CheckpointError naming the file."""
+    p = resolve(path) / META
+    try:
+        meta = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint meta '{p}' is corrupted (not valid JSON: {e})") from None
+    for key in ("preset", "variant", "stage", "step", "shapes"):
+        if key not in meta:
+            raise CheckpointError(f"checkpoint meta '{p}' lacks the key '{key}'")
+    return meta
+
+
+def load_weights(path: Path | str, verify: bool = True) -> tuple[dict[str, torch.Tensor], dict]:
+    """(state_dict, meta) of a checkpoint. `verify` checks the sha256 recorded in meta.json."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = resolve(path)
+    meta = read_meta(folder)
+    wpath = folder / WEIGHTS
+    if verify and meta.get("weights_sha256") and _sha256(wpath) != meta["weights_sha256"]:
+        raise CheckpointError(f"checkpoint weights '{wpath}' are corrupted or were replaced: sha256 differs "
+                              f"from the one recorded in {META}")
+    try:
+        sd = load_file(str(wpath))
+    except (SafetensorError, OSError, RuntimeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint weights '{wpath}' cannot be read (corrupted or truncated?): {e}") from None
+    return sd, meta
+
+
+def check_preset(meta: dict, cfg, where: str = "") -> None:
+    """Refuse a checkpoint trained with another preset than `cfg.name`."""
+    if meta["preset"] != cfg.name:
+        raise CheckpointError(f"checkpoint {where}was trained with preset '{meta['preset']}' but the config "
+                              f"is preset '{cfg.name}': build the model with get_config('{meta['preset']}')")
+
+
+def check_shapes(state_dict: dict[str, torch.Tensor], model: torch.nn.Module, where: str = "",
+                 allow_missing: tuple[str, ...] = ()) -> None:
+    """Refuse weights whose keys or shapes differ from `model`'s, naming the first few that differ.
+
+    `allow_missing`: key substrings that may be absent from the checkpoint (e.g. 'lora_' when a Stage-I
+    checkpoint initialises a Stage-II model).
+    """
+    own = model.state_dict()
+    bad = [f"{k}: checkpoint {list(v.shape)} vs model {list(own[k].shape)}"
+           for k, v in state_dict.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
+    unexpected = [k for k in state_dict if k not in own]
+    missing = [k for k in own if k not in state_dict and not any(s in k for s in allow_missing)]
+    if bad or unexpected or missing:
+        parts = []
+        if bad:
+            parts.append(f"{len(bad)} tensor shape(s) differ, e.g. " + "; ".join(bad[:3]))
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected key(s), e.g. {unexpected[:3]}")
+        if missing:
+            parts.append(f"{len(missing)} missing key(s), e.g. {missing[:3]}")
+        raise CheckpointError(f"checkpoint {where}does not fit the model: " + "; ".join(parts))
+
+
+def load_into(model: torch.nn.Module, path: Path | str, cfg=None, allow_missing: tuple[str, ...] = (),
+              verify: bool = True) -> dict:
+    """Load a checkpoint's weights into `model` after the preset and shape checks; returns its meta."""
+    sd, meta = load_weights(path, verify=verify)
+    where = f"'{resolve(path)}' "
+    if cfg is not None:
+        check_preset(meta, cfg, where)
+    check_shapes(sd, model, where, allow_missing)
+    own = model.state_dict()
+    sd = {k: v.to(own[k].dtype) for k, v in sd.items()}
+    model.load_state_dict(sd, strict=False)  # strictness checked above (allow_missing)
+    return meta
+
+
+def load_train_state(path: Path | str) -> dict:
+    """The resume state (optimizer, EMA, RNG, sampler) saved beside the weights."""
+    folder = resolve(path)
+    p = folder / STATE
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint '{folder}' has no {STATE}: it cannot be resumed exactly "
+                                f"(use --init to start a new run from its weights)")
+    try:
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for corrupt pickles / zips
+        raise CheckpointError(f"resume state '{p}' cannot be read (corrupted or truncated?): {e}") from None
+
+
+def stats_close(a: Any, b: Any, atol: float = 1e-6, path: str = "") -> str | None:
+    """None if two data-statistics structures agree; else the first key path that differs, e.g.
+    ``"action.low[3] (0.1 vs 0.2)"``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            p = f"{path}.{k}" if path else str(k)
+            if k not in a or k not in b:
+                return f"{p} (present in only one)"
+            d = stats_close(a[k], b[k], atol, p)
+            if d:
+                return d
+        return None
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return f"{path} (length {len(a)} vs {len(b)})"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            d = stats_close(x, y, atol, f"{path}[{i}]")
+            if d:
+                return d
+        return None
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return None if abs(float(a) - float(b)) <= atol * max(1.0, abs(float(a))) else f"{path} ({a} vs {b})"
+    return None if a == b else f"{path} ({a!r} vs {b!r})"
+
+
+def check_data_stats(meta: dict, stats: dict | None, where: str = "") -> None:
+    """Refuse a dataset whose action-normalization statistics differ from the checkpoint's."""
+    saved = meta.get("data_stats")
+    if saved is None or stats is None:
+        return
+    diff = stats_close(saved, jsonable(stats))
+    if diff:
+        raise CheckpointError(f"dataset statistics do not match checkpoint {where}(first difference: "
+                              f"{diff}): the checkpoint was trained on other data or another "
+                              f"normalization; rebuild the cache or use the matching checkpoint")
+
+
+def load_model(path: Path | str, cfg=None, device: str | torch.device = "cpu"):
+    """(OAWAM model with the checkpoint's weights, meta). The config is rebuilt from the checkpoint's
+    preset and variant unless `cfg` is given (then its preset must match)."""
+    from .config import get_config, variant
+    from .model import OAWAM
+
+    meta = read_meta(path)
+    if cfg is None:
+        cfg = variant(get_config(meta["preset"], stage=int(meta["stage"])), meta["variant"])
+    model = OAWAM(cfg)
+    load_into(model, path, cfg)
+    return model.to(device).eval(), meta

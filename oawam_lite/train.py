@@ -1,0 +1,741 @@
+"""One training loop for the three stages (paper §3.5 and App. G); the stage is `cfg.stage`.
+
+=========  =================================================  ==================================
+stage      trainable (model submodule names)                  loss (`losses.loss_weights`)
+=========  =================================================  ==================================
+0          trunk + lm_head + slots + world_head               VQ next-token CE + L_world; the OA
+                                                              mask width is annealed from the full
+                                                              width to addr_dim over the first
+                                                              `cfg.oa_anneal_frac` of the stage
+I  (1)     slots + world_head (trunk and lm_head frozen)      L_world
+II (2)     LoRA (peft; q,k,v,o,gate,up,down of the trunk)     full Eq. 6: L_act + 0.5 L_world +
+           + slots + world_head + action_head + role_attn     0.04 L_vq + ramped L_compose + L_role
+=========  =================================================  ==================================
+
+All stages: AdamW (cfg.betas, cfg.weight_decay on matrices only), cosine schedule with linear
+warmup (cfg.warmup_frac) decaying to cfg.min_lr_frac of the peak cfg.lr[stage], gradient clipping
+cfg.grad_clip. Stage II keeps an EMA of the trainable weights (cfg.ema_decay); the checkpoint's policy
+weights are the EMA weights with LoRA merged into the base matrices, so a Stage-II checkpoint loads
+into a plain `OAWAM(cfg)` with no `peft`. Departure from the paper: with a few hundred lite steps a
+fixed 0.999 EMA would still be ~the initial weights, so the decay is warmed up as
+``min(cfg.ema_decay, (1 + step) / (10 + step))`` (the usual EMA warmup); at paper scale it reaches
+0.999 after ~9k of 100k steps.
+
+Data: the loop owns a seeded sampler of `SampleDataset` indices (each index is one (episode, pivot)
+training sample); its RNG state is part of the resume state, as are the torch / numpy / python RNGs,
+the optimizer, the EMA and the log, so resuming is exact (bitwise on CPU: see tests/test_train.py).
+
+Distributed: the same function under `torchrun --nproc_per_node N -m oawam_lite.train ...` uses DDP
+(gloo on CPU, NCCL on GPU); each rank takes a disjoint slice of the global batch of
+`cfg.batch_size * world_size` samples. For the `paper` preset (or `strategy="fsdp"`) the trunk's
+decoder layers and the model are sharded with FSDP2 (`torch.distributed.fsdp.fully_shard`) and
+bf16 compute on GPU; only rank 0 writes files, with a full (gathered) state dict.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import math
+import os
+import random
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from . import checkpoint as ckpt
+from .config import Config, get_config, variant
+from .paths import checkpoints_dir
+
+# Which submodules of OAWAM each stage trains (LoRA adapters are added in stage II).
+STAGE_GROUPS: dict[int, tuple[str, ...]] = {
+    0: ("trunk", "lm_head", "slots", "world_head"),
+    1: ("slots", "world_head"),
+    2: ("slots", "world_head", "action_head", "role_attn"),
+}
+STAGE_NAMES = {0: "Stage 0 (trunk pretraining)", 1: "Stage I (slot-adapter alignment)",
+               2: "Stage II (LoRA finetuning)"}
+# The seven trunk projections LoRA adapts (names as in transformers' Chameleon).
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+
+class TrainError(ValueError):
+    """Bad input to the training loop (steps, dataset, resume request)."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# schedules (pure functions)
+# ---------------------------------------------------------------------------------------------------
+def lr_at(step: int, total: int, peak: float, warmup_frac: float, min_lr_frac: float) -> float:
+    """Learning rate for update `step` (0-based) of `total`: linear warmup, then cosine to min.
+
+    Warmup lasts ``w = max(1, round(warmup_frac * total))`` updates and reaches `peak` at update
+    w - 1; the cosine then decays to ``min_lr_frac * peak`` at the last update. E.g. total=10,
+    warmup_frac=0.2, peak=1, min_lr_frac=0.1 gives
+    [0.5, 1.0, 0.966, 0.868, 0.722, 0.55, 0.378, 0.232, 0.134, 0.1].
+    """
+    w = max(1, round(warmup_frac * total))
+    if step < w:
+        return peak * (step + 1) / w
+    progress = (step - w + 1) / max(1, total - w)
+    lo = min_lr_frac * peak
+    return lo + (peak - lo) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def ema_decay_at(step: int, decay: float) -> float:
+    """EMA decay used after update `step`: min(decay, (1+step)/(10+step)) (warmup; see module doc)."""
+    return min(decay, (1.0 + step) / (10.0 + step))
+
+
+# ---------------------------------------------------------------------------------------------------
+# trainable groups, LoRA, EMA
+# ---------------------------------------------------------------------------------------------------
+def _unwrap(model: nn.Module) -> nn.Module:
+    return model.module if hasattr(model, "module") and isinstance(model.module, nn.Module) else model
+
+
+def add_lora(model: nn.Module, cfg: Config) -> nn.Module:
+    """Inject peft LoRA adapters (r, alpha, dropout from cfg) into the trunk's seven projections."""
+    from peft import LoraConfig, inject_adapter_in_model
+
+    lcfg = LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
+                      target_modules=list(LORA_TARGETS), bias="none")
+    inject_adapter_in_model(lcfg, model.trunk)
+    if not any("lora_" in n for n, _ in model.named_parameters()):
+        raise RuntimeError(f"LoRA found none of {LORA_TARGETS} in model.trunk")
+    return model
+
+
+def set_trainable(model: nn.Module, stage: int) -> list[str]:
+    """Freeze everything, then unfreeze the stage's groups (+ LoRA in stage II). Returns trainable names."""
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for name in STAGE_GROUPS[stage]:
+        mod = getattr(model, name, None)
+        if mod is None:  # e.g. the holistic baseline has no slot stream, role_attention=False no role_attn
+            continue
+        for p in mod.parameters():
+            p.requires_grad_(True)
+    if stage == 2:
+        for n, p in model.named_parameters():
+            if "lora_" in n:
+                p.requires_grad_(True)
+    return [n for n, p in model.named_parameters() if p.requires_grad]
+
+
+def make_optimizer(named: list[tuple[str, nn.Parameter]], cfg: Config) -> torch.optim.AdamW:
+    """AdamW over the trainable parameters; weight decay on matrices only (not on norms and biases)."""
+    decay = [p for n, p in named if p.ndim >= 2]
+    no_decay = [p for n, p in named if p.ndim < 2]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW([g for g in groups if g["params"]], lr=cfg.lr[cfg.stage], betas=tuple(cfg.betas))
+
+
+class EMA:
+    """Exponential moving average of the trainable parameters (Stage II, decay cfg.ema_decay)."""
+
+    def __init__(self, named: Iterable[tuple[str, nn.Parameter]], decay: float):
+        self.decay = decay
+        self.shadow = {n: p.detach().clone() for n, p in named}
+
+    @torch.no_grad()
+    def update(self, named: Iterable[tuple[str, nn.Parameter]], step: int) -> float:
+        d = ema_decay_at(step, self.decay)
+        for n, p in named:
+            self.shadow[n].lerp_(p.detach(), 1.0 - d)  # shadow = d * shadow + (1 - d) * p
+        return d
+
+    @contextlib.contextmanager
+    def swapped_in(self, model: nn.Module):
+        """Temporarily put the EMA weights into `model` (restores the live weights exactly afterwards)."""
+        params = dict(model.named_parameters())
+        live = {n: params[n].detach().clone() for n in self.shadow}
+        with torch.no_grad():
+            for n, v in self.shadow.items():
+                params[n].copy_(v)
+        try:
+            yield model
+        finally:
+            with torch.no_grad():
+                for n, v in live.items():
+                    params[n].copy_(v)
+
+    def state_dict(self) -> dict:
+        """Full tensors on CPU (under FSDP each shard is gathered: every rank must call this)."""
+        return {"decay": self.decay, "shadow": {n: _full(v).cpu() for n, v in self.shadow.items()}}
+
+    def load_state_dict(self, sd: dict) -> None:
+        missing = set(self.shadow) ^ set(sd["shadow"])
+        if missing:
+            raise ckpt.CheckpointError(f"EMA state does not fit the model: keys differ, e.g. {sorted(missing)[:3]}")
+        for n, v in sd["shadow"].items():
+            sh = self.shadow[n]
+            if hasattr(sh, "device_mesh"):  # FSDP: keep only this rank's shard of the full tensor
+                from torch.distributed.tensor import distribute_tensor
+
+                v = distribute_tensor(v.to(sh.dtype), sh.device_mesh, sh.placements)
+            sh.copy_(v)
+
+
+def _full(t: torch.Tensor) -> torch.Tensor:
+    """A DTensor (FSDP shard) -> the full tensor; plain tensors pass through."""
+    return t.full_tensor() if hasattr(t, "full_tensor") else t
+
+
+def policy_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
+    """The model's weights with LoRA merged in: W + scaling * B @ A under the plain OAWAM key names.
+
+    Computed without touching the live weights (peft's merge/unmerge would round them), so exact
+    resume is unaffected.
+    """
+    from peft.tuners.lora import LoraLayer
+
+    sd = {k: v.detach().clone() for k, v in model.state_dict().items() if "lora_" not in k}
+    for name, mod in model.named_modules():
+        if isinstance(mod, LoraLayer):
+            with torch.no_grad():
+                delta = mod.get_delta_weight(mod.active_adapters[0])
+            w = f"{name}.base_layer.weight"
+            base = sd.pop(w)
+            sd[f"{name}.weight"] = base + delta.to(base.dtype)
+            if f"{name}.base_layer.bias" in sd:
+                sd[f"{name}.bias"] = sd.pop(f"{name}.base_layer.bias")
+    return sd
+
+
+# ---------------------------------------------------------------------------------------------------
+# data: the loop's own seeded sampler
+# ---------------------------------------------------------------------------------------------------
+class IndexSampler:
+    """Seeded epochs of shuffled dataset indices; `next(k)` gives the next k (crossing epochs)."""
+
+    def __init__(self, n: int, seed: int):
+        if n <= 0:
+            raise TrainError("the training dataset is empty (0 samples)")
+        self.n = n
+        self.gen = torch.Generator().manual_seed(seed)
+        self.perm = torch.randperm(n, generator=self.gen)
+        self.pos = 0
+        self.epoch = 0
+
+    def next(self, k: int) -> list[int]:
+        out: list[int] = []
+        while len(out) < k:
+            if self.pos >= self.n:
+                self.perm, self.pos, self.epoch = torch.randperm(self.n, generator=self.gen), 0, self.epoch + 1
+            take = self.perm[self.pos:self.pos + (k - len(out))]
+            out.extend(int(i) for i in take)
+            self.pos += len(take)
+        return out
+
+    def state_dict(self) -> dict:
+        return {"n": self.n, "gen": self.gen.get_state(), "perm": self.perm.clone(), "pos": self.pos,
+                "epoch": self.epoch}
+
+    def load_state_dict(self, sd: dict) -> None:
+        if sd["n"] != self.n:
+            raise ckpt.CheckpointError(f"the resume state's sampler saw {sd['n']} training samples but the "
+                                       f"dataset now has {self.n}: the data changed since the checkpoint")
+        self.gen.set_state(sd["gen"])
+        self.perm, self.pos, self.epoch = sd["perm"].clone(), int(sd["pos"]), int(sd["epoch"])
+
+
+def dataset_stats(dataset: Any) -> dict | None:
+    """The dataset's data statistics (action normalization) as JSON values, or None if it has none."""
+    for attr in ("stats", "action_stats", "norm_stats"):
+        s = getattr(dataset, attr, None)
+        if s is None:
+            continue
+        if callable(getattr(s, "to_dict", None)):
+            s = s.to_dict()
+        return ckpt.jsonable(s)
+    return None
+
+
+def _to_device(batch: dict, device: torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def _load_dataset(cfg: Config):
+    from .dataset import SampleDataset
+
+    return SampleDataset(cfg, "train")
+
+
+def _collate_fn():
+    from .dataset import collate
+
+    return collate
+
+
+# ---------------------------------------------------------------------------------------------------
+# RNG state (exact resume)
+# ---------------------------------------------------------------------------------------------------
+def _rng_state() -> dict:
+    st = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "numpy": [st[0], st[1].tolist(), int(st[2]), int(st[3]), float(st[4])],
+            "python": random.getstate(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def _set_rng_state(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    n = s["numpy"]
+    np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
+    py = s["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if s.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+# ---------------------------------------------------------------------------------------------------
+# logging
+# ---------------------------------------------------------------------------------------------------
+class RunLog:
+    """Every named loss per step: rows in memory, streamed to `train_log.csv.partial` while training,
+    written atomically to `train_log.csv` with each checkpoint."""
+
+    def __init__(self, out_dir: Path, rows: list[dict] | None = None, enabled: bool = True):
+        self.out_dir, self.rows, self.enabled = out_dir, list(rows or []), enabled
+        self._partial = out_dir / (ckpt.LOG + ".partial")
+        if enabled:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            self._f = open(self._partial, "w")
+            for r in self.rows:
+                self._f.write(repr(r) + "\n")
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        if self.enabled:
+            self._f.write(repr(row) + "\n")
+            self._f.flush()
+
+    def columns(self) -> list[str]:
+        cols: list[str] = []
+        for r in self.rows:
+            cols.extend(k for k in r if k not in cols)
+        return cols
+
+    def write(self) -> Path:
+        cols = self.columns()
+
+        def w(tmp: Path) -> None:
+            with open(tmp, "w", newline="") as f:
+                wr = csv.DictWriter(f, fieldnames=cols, restval="")
+                wr.writeheader()
+                wr.writerows(self.rows)
+
+        return ckpt.atomic_write(self.out_dir / ckpt.LOG, w)
+
+    def close(self) -> None:
+        if self.enabled and not self._f.closed:
+            self._f.close()
+            self._partial.unlink(missing_ok=True)
+
+
+def read_log(path: Path | str) -> list[dict]:
+    """Rows of a train_log.csv (numbers parsed), for plots and for resuming."""
+    p = Path(path)
+    p = p / ckpt.LOG if p.is_dir() else p
+    with open(p, newline="") as f:
+        rows = list(csv.DictReader(f))
+
+    def num(v: str):
+        if v == "":
+            return None
+        try:
+            f = float(v)
+        except ValueError:
+            return v
+        return int(f) if f.is_integer() and "." not in v and "e" not in v.lower() else f
+
+    return [{k: num(v) for k, v in r.items()} for r in rows]
+
+
+# ---------------------------------------------------------------------------------------------------
+# distributed
+# ---------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
+    strategy: str = "single"  # "single", "ddp" or "fsdp"
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(cfg: Config, strategy: str | None = None) -> Dist:
+    """Read torchrun's environment; init the process group (NCCL on GPU, gloo on CPU) if world > 1."""
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available()
+    device = torch.device(f"cuda:{local}" if cuda else "cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    if strategy is None:
+        strategy = "single" if world == 1 else ("fsdp" if cfg.name == "paper" else "ddp")
+    if strategy not in ("single", "ddp", "fsdp"):
+        raise TrainError(f"strategy must be 'single', 'ddp' or 'fsdp', got {strategy!r}")
+    return Dist(rank, world, local, device, strategy)
+
+
+def _wrap(model: nn.Module, d: Dist) -> nn.Module:
+    if d.strategy == "ddp":
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        # find_unused_parameters: a stage's groups may hold parameters a batch does not reach
+        # (e.g. role_attn when the variant has no role loss), which plain DDP would wait for forever.
+        return DDP(model, device_ids=[d.local_rank] if d.device.type == "cuda" else None,
+                   find_unused_parameters=True)
+    if d.strategy == "fsdp":
+        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+
+        mp = (MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
+              if d.device.type == "cuda" else MixedPrecisionPolicy())
+        layers = getattr(model.trunk, "layers", [])
+        for layer in layers:  # one FSDP unit per decoder block (the paper's 32 blocks), then the root
+            fully_shard(layer, mp_policy=mp)
+        fully_shard(model, mp_policy=mp)
+        return model
+    return model
+
+
+def _full_state(model: nn.Module, d: Dist) -> dict[str, torch.Tensor]:
+    """The full (unsharded) state dict on CPU; under FSDP gathered from all ranks."""
+    if d.strategy == "fsdp":
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+
+        return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+    return {k: v.detach().cpu() for k, v in _unwrap(model).state_dict().items()}
+
+
+def _allreduce_mean(values: dict[str, float], d: Dist) -> dict[str, float]:
+    if d.world == 1:
+        return values
+    import torch.distributed as dist
+
+    keys = sorted(values)
+    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=d.device)
+    dist.all_reduce(t)
+    return {k: float(v) / d.world for k, v in zip(keys, t.tolist(), strict=True)}
+
+
+
+# ---------------------------------------------------------------------------------------------------
+# the loop
+# ---------------------------------------------------------------------------------------------------
+def default_out_dir(cfg: Config, variant_name: str) -> Path:
+    return checkpoints_dir() / f"{cfg.name}_{variant_name}_stage{cfg.stage}"
+
+
+def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_dir: Path | None = None,
+          init: Path | None = None, resume: bool = False, *, dataset: Any = None,
+          collate: Callable | None = None, stop_after: int | None = None, save_every: int | None = None,
+          half: bool = True, progress: bool = True, strategy: str | None = None,
+          model_fn: Callable[[Config], nn.Module] | None = None) -> Path:
+    """Train stage `cfg.stage` of variant `variant_name`; returns the checkpoint folder.
+
+    steps: updates in this stage (default cfg.steps[stage]); the schedules span all of them.
+    init: checkpoint of the previous stage (0 -> I -> II) whose weights start this one.
+    resume: continue the unfinished (or interrupted) run saved in `out_dir` exactly.
+    dataset / collate: default `SampleDataset(cfg, 'train')` / `dataset.collate`.
+    stop_after: stop after this many updates (of `steps`) with a resumable checkpoint.
+    save_every: also save a resumable checkpoint every this many updates.
+    half: store model.safetensors in fp16 (the shipped size); the resume state stays fp32.
+    model_fn: builds the model (default `OAWAM`); tests pass a tiny stand-in.
+    """
+    cfg = variant(cfg, variant_name)
+    stage = cfg.stage
+    total = cfg.steps[stage] if steps is None else steps
+    out_dir = Path(out_dir) if out_dir is not None else default_out_dir(cfg, variant_name)
+    prev_meta = None
+    if resume:
+        if not (out_dir / ckpt.META).is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint to resume in '{out_dir}' (missing {ckpt.META})")
+        prev_meta = ckpt.read_meta(out_dir)
+        for key, want in (("preset", cfg.name), ("variant", variant_name), ("stage", stage)):
+            if prev_meta[key] != want:
+                raise ckpt.CheckpointError(f"--resume: checkpoint '{out_dir}' has {key}={prev_meta[key]!r} "
+                                           f"but this run has {key}={want!r}")
+        if steps is None:
+            total = int(prev_meta["total_steps"])
+        elif steps != prev_meta["total_steps"]:
+            raise TrainError(f"--resume: checkpoint '{out_dir}' was a {prev_meta['total_steps']}-step run; "
+                             f"--steps {steps} would change its schedule")
+    if not isinstance(total, int) or isinstance(total, bool) or total <= 0:
+        raise TrainError(f"step count must be a positive int, got {total!r} "
+                         f"({'--steps' if steps is not None else f'cfg.steps[{stage}]'})")
+    if stop_after is not None and not 0 < stop_after <= total:
+        raise TrainError(f"stop_after must be in 1..{total}, got {stop_after}")
+
+    # ---- data ---------------------------------------------------------------------------------
+    if dataset is None:
+        dataset = _load_dataset(cfg)
+    collate = collate or _collate_fn()
+    if len(dataset) == 0:
+        raise TrainError(f"the training dataset is empty (0 samples) for preset '{cfg.name}': "
+                         f"write demos and build the cache first (oawam demos / oawam cache)")
+    stats = dataset_stats(dataset)
+
+    # ---- model --------------------------------------------------------------------------------
+    d = setup_distributed(cfg, strategy)
+    torch.manual_seed(cfg.seed + stage)  # same initial weights on every rank
+    if model_fn is None:
+        from .model import OAWAM as model_fn  # noqa: N813
+    model = model_fn(cfg)
+    init_meta = None
+    if init is not None and not resume:
+        init_meta = ckpt.read_meta(init)
+        ckpt.check_data_stats(init_meta, stats, f"'{ckpt.resolve(init)}' ")
+        ckpt.load_into(model, init, cfg)
+        if init_meta["stage"] != stage - 1 and stage > 0:
+            warnings.warn(f"--init checkpoint is stage {init_meta['stage']}, not the previous stage {stage - 1}",
+                          stacklevel=2)
+        if init_meta["variant"] != variant_name:
+            warnings.warn(f"--init checkpoint is variant {init_meta['variant']!r}, this run {variant_name!r}",
+                          stacklevel=2)
+    if stage == 2:
+        add_lora(model, cfg)
+    set_trainable(model, stage)
+    model.to(d.device)
+
+    state = None
+    if resume:
+        state = ckpt.load_train_state(out_dir)
+        ckpt.check_data_stats(prev_meta, stats, f"'{out_dir}' ")
+        ckpt.check_shapes(state["model"], model, f"'{out_dir}' ({ckpt.STATE}) ")
+        model.load_state_dict(state["model"])
+    model = _wrap(model, d)
+    named = [(n, p) for n, p in _unwrap(model).named_parameters() if p.requires_grad]
+    opt = make_optimizer(named, cfg)
+    ema = EMA(named, cfg.ema_decay) if stage == 2 else None
+    sampler = IndexSampler(len(dataset), seed=cfg.seed * 1000 + stage)
+    start = 0
+    log_rows: list[dict] = []
+    if state is not None:
+        if d.strategy == "fsdp":
+            from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+            set_optimizer_state_dict(model, opt, state["optimizer"], options=StateDictOptions(full_state_dict=True))
+        else:
+            opt.load_state_dict(state["optimizer"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"])
+        sampler.load_state_dict(state["sampler"])
+        start = int(state["step"])
+        rng = state["rng"][d.rank] if d.rank < len(state["rng"]) else state["rng"][0]
+        _set_rng_state(rng)
+        log_rows = [r for r in ckpt_log_rows(out_dir) if int(r["step"]) < start]
+    else:
+        torch.manual_seed(cfg.seed + stage + 7919 * d.rank)  # per-rank noise (flow tau, augmentations)
+        np.random.seed((cfg.seed + stage + 7919 * d.rank) % 2**32)
+        random.seed(cfg.seed + stage + 7919 * d.rank)
+    log = RunLog(out_dir, log_rows, enabled=d.main)
+
+    from .losses import loss_weights, mask_width
+
+    n_tokens = None
+    t_run = time.perf_counter()
+    seconds_before = float(prev_meta.get("train_seconds", 0.0)) if prev_meta and state is not None else 0.0
+    end = stop_after if stop_after is not None else total
+    if start >= end:
+        log.close()
+        return out_dir
+    run_means: dict[str, float] = {}
+    warned_nograd = False
+    meta_common = dict(preset=cfg.name, variant=variant_name, stage=stage, total_steps=total, data_stats=stats,
+                       config=dataclasses.asdict(cfg), trainable_groups=[g for g in STAGE_GROUPS[stage]
+                                                                         if hasattr(_unwrap(model), g)]
+                       + (["lora"] if stage == 2 else []),
+                       trainable_params=sum(p.numel() for _, p in named),
+                       lora=dict(r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
+                                 targets=list(LORA_TARGETS), merged_into_weights=True) if stage == 2 else None,
+                       ema=dict(decay=cfg.ema_decay, warmup="min(decay, (1+step)/(10+step))",
+                                weights_are_ema=True) if stage == 2 else None,
+                       init=None if init_meta is None else dict(path=str(init), preset=init_meta["preset"],
+                                                                variant=init_meta["variant"],
+                                                                stage=init_meta["stage"], step=init_meta["step"]),
+                       world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_size,
+                       git=ckpt.git_commit())
+    if prev_meta and state is not None:
+        meta_common["init"] = prev_meta.get("init")
+
+    def save(step_done: int) -> None:
+        """Checkpoint after `step_done` updates: policy weights, resume state, log, meta (rank 0 writes)."""
+        live = _full_state(model, d)
+        if ema is not None:
+            with ema.swapped_in(_unwrap(model)):
+                policy = _full_state(model, d) if d.strategy == "fsdp" else policy_state_dict(_unwrap(model))
+            if d.strategy == "fsdp":
+                policy = _merge_lora_keys(policy, cfg)
+        else:
+            policy = live
+        rngs = [_rng_state()]
+        if d.world > 1:
+            import torch.distributed as dist
+
+            gathered: list = [None] * d.world
+            dist.all_gather_object(gathered, rngs[0])
+            rngs = gathered
+        optim_state = _optim_state(opt, model, d)  # collective under FSDP: every rank calls it
+        ema_state = ema.state_dict() if ema is not None else None
+        if not d.main:
+            return
+        train_state = {"model": live, "optimizer": optim_state, "ema": ema_state,
+                       "sampler": sampler.state_dict(), "rng": rngs, "step": step_done}
+        seconds = seconds_before + (time.perf_counter() - t_run)
+        done_steps = step_done - start
+        meta = dict(meta_common, step=step_done, complete=step_done >= total, train_seconds=round(seconds, 3),
+                    s_per_step=round((time.perf_counter() - t_run) / max(1, done_steps), 4),
+                    tokens_per_step=n_tokens)
+        log.write()
+        ckpt.save(out_dir, policy, meta, train_state=train_state, half=half)
+
+    bar = None
+    if progress and d.main:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=end, initial=start, desc=f"{cfg.name} {variant_name} {STAGE_NAMES[stage]}",
+                   dynamic_ncols=True, file=sys.stderr)
+    step = start
+    try:
+        model.train()
+        for step in range(start, end):
+            t0 = time.perf_counter()
+            idx = sampler.next(cfg.batch_size * d.world)[d.rank::d.world]
+            batch = _to_device(collate([dataset[i] for i in idx]), d.device)
+            if "input_ids" in batch:
+                n_tokens = int(batch["input_ids"].numel()) * d.world
+            lr = lr_at(step, total, cfg.lr[stage], cfg.warmup_frac, cfg.min_lr_frac)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            mw = mask_width(cfg, step, total) if stage == 0 else None
+            autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if d.device.type == "cuda"
+                        else contextlib.nullcontext())
+            with autocast:
+                _, losses = model(batch, step=step, total_steps=total, mask_width=mw)
+            loss = losses["total"]
+            opt.zero_grad(set_to_none=True)
+            if loss.requires_grad:
+                loss.backward()
+                grads = [p for _, p in named if p.grad is not None]
+                # max_norm=inf when clipping is off: the norm is still logged and the grads scale by 1.0
+                gn = (torch.nn.utils.clip_grad_norm_(grads, cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
+                      if grads else torch.zeros(()))
+                opt.step()
+            else:  # e.g. the no-world variant in Stage I, whose only loss is switched off
+                gn = torch.zeros(())
+                if not warned_nograd:
+                    warnings.warn(f"{variant_name} stage {stage}: the total loss has no gradient (every term is "
+                                  f"switched off for this variant); steps only log", stacklevel=2)
+                    warned_nograd = True
+            ema_d = ema.update(named, step) if ema is not None else None
+            vals = {k: float(v.detach()) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
+            vals = _allreduce_mean(vals, d)
+            row = {"step": step, "lr": lr, **{f"loss_{k}" if k != "total" else "loss": v for k, v in vals.items()}}
+            row.update({f"w_{k}": float(v) for k, v in loss_weights(cfg, step, total).items()})
+            row.update(grad_norm=float(gn), mask_width=mw if mw is not None else "",
+                       ema_decay=ema_d if ema_d is not None else "", sec=round(time.perf_counter() - t0, 4))
+            log.add(row)
+            for k, v in vals.items():
+                run_means[k] = v if k not in run_means else 0.9 * run_means[k] + 0.1 * v
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix({k: f"{v:.3g}" for k, v in sorted(run_means.items(), key=lambda kv: kv[0] != "total")
+                                 if k == "total" or abs(v) > 0}, refresh=False)
+            if save_every and (step + 1) % save_every == 0 and step + 1 < end:
+                save(step + 1)
+        save(end)
+    except KeyboardInterrupt:  # keep what was done: a resumable checkpoint at the last finished update
+        if step > start:
+            save(step)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        log.close()
+    if d.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+    return out_dir
+
+
+def ckpt_log_rows(out_dir: Path) -> list[dict]:
+    p = Path(out_dir) / ckpt.LOG
+    return read_log(p) if p.is_file() else []
+
+
+def _optim_state(opt: torch.optim.Optimizer, model: nn.Module, d: Dist) -> dict:
+    if d.strategy == "fsdp":
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict
+
+        return get_optimizer_state_dict(model, opt, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+    return opt.state_dict()
+
+
+def _merge_lora_keys(sd: dict[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:
+    """policy_state_dict for an already gathered state dict (FSDP path): fold lora_B @ lora_A in."""
+    scale = cfg.lora_alpha / cfg.lora_r
+    out = {k: v for k, v in sd.items() if "lora_" not in k and ".base_layer." not in k}
+    for k, v in sd.items():
+        if k.endswith(".base_layer.weight"):
+            name = k[: -len(".base_layer.weight")]
+            a = sd[f"{name}.lora_A.default.weight"].float()
+            b = sd[f"{name}.lora_B.default.weight"].float()
+            out[f"{name}.weight"] = (v.float() + scale * (b @ a)).to(v.dtype)
+        elif k.endswith(".base_layer.bias"):
+            out[k.replace(".base_layer.bias", ".bias")] = v
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# torchrun entry point: torchrun --nproc_per_node 2 -m oawam_lite.train --preset debug --stage 0 ...
+# ---------------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from .config import PRESETS, VARIANTS
+
+    p = argparse.ArgumentParser(prog="python -m oawam_lite.train", description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="lite", choices=sorted(PRESETS))
+    p.add_argument("--stage", type=int, choices=(0, 1, 2), required=True)
+    p.add_argument("--variant", default="V0", choices=sorted(VARIANTS))
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--init", default=None)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--out", default=None)
+    p.add_argument("--strategy", default=None, choices=("single", "ddp", "fsdp"))
+    a = p.parse_args(argv)
+    cfg = get_config(a.preset, stage=a.stage)
+    try:
+        train(cfg, a.variant, steps=a.steps, out_dir=Path(a.out) if a.out else None,
+              init=Path(a.init) if a.init else None, resume=a.resume, strategy=a.strategy)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"oawam train: error: {e}", file=sys.stderr)
+        return 2
+    finally:
+        import torch.distributed as dist
+
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

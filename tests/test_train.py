@@ -1,0 +1,228 @@
+"""Tests of the one training loop (paper App. G): exact resume, per-stage trainable groups, schedules,
+and bad input. Real `OAWAM` (debug preset) on a tiny synthetic perception cache (no simulator)."""
+
+import dataclasses
+import json
+import math
+
+import pytest
+import torch
+
+from oawam_lite import checkpoint as ckpt
+from oawam_lite.config import get_config
+from oawam_lite.dataset import SampleDataset, fake_episode, perceive_episode, write_cache
+from oawam_lite.language import LabelEncoder
+from oawam_lite.losses import loss_weights, mask_width
+from oawam_lite.model import OAWAM
+from oawam_lite.perception import EpisodePerception
+from oawam_lite.train import STAGE_GROUPS, TrainError, ema_decay_at, lr_at, read_log, train
+from oawam_lite.vq import LiteVQ
+
+
+def fake_cache(cfg, root, n_episodes=3, n_frames=6, shift=0.0):
+    """A perception cache of synthetic episodes (`dataset.fake_episode`) with a random frozen VQ."""
+    torch.manual_seed(0)
+    per = EpisodePerception(cfg, LiteVQ(cfg).eval(), LabelEncoder(cfg, backend="learned"))
+    eps = []
+    for s in range(n_episodes):
+        fe = fake_episode(cfg, n_frames, seed=s)
+        ep = perceive_episode(per, fe["obs"], bddl=fe["bddl"])
+        acts = fe["actions"].copy()
+        acts[:, :6] += shift  # `shift` changes the action statistics (a "different dataset")
+        ep.update(actions=acts, instruction=fe["instruction"], key=f"fake_{s:02d}")
+        eps.append(ep)
+    return write_cache(cfg, eps, root)
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    torch.set_num_threads(1)
+    cfg = get_config("debug")
+    return SampleDataset(cfg, "train", cache=fake_cache(cfg, tmp_path_factory.mktemp("cache")))
+
+
+@pytest.fixture(scope="module")
+def chain(ds, tmp_path_factory):
+    """Stage 0 -> I checkpoints (2 steps each, fp32 weights) that later stages start from."""
+    root = tmp_path_factory.mktemp("chain")
+    s0 = train(get_config("debug", stage=0), steps=2, out_dir=root / "s0", dataset=ds, half=False, progress=False)
+    s1 = train(get_config("debug", stage=1), steps=2, out_dir=root / "s1", init=s0, dataset=ds, half=False,
+               progress=False)
+    return s0, s1
+
+
+def _files(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def _log_without_time(folder):
+    return [{k: v for k, v in r.items() if k != "sec"} for r in read_log(folder)]
+
+
+# ---- exact resume ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("stage", [0, 2])
+def test_resume_is_bitwise_exact(ds, chain, tmp_path, stage):
+    cfg = get_config("debug", stage=stage)
+    init = chain[1] if stage == 2 else None
+    kw = dict(dataset=ds, init=init, progress=False)
+    full = train(cfg, steps=4, out_dir=tmp_path / "full", **kw)
+    part = train(cfg, steps=4, out_dir=tmp_path / "part", stop_after=2, **kw)
+    assert ckpt.read_meta(part)["step"] == 2 and not ckpt.read_meta(part)["complete"]
+    part = train(cfg, out_dir=tmp_path / "part", resume=True, dataset=ds, progress=False)
+    a, b = ckpt.load_train_state(full), ckpt.load_train_state(part)
+    assert a["step"] == b["step"] == 4
+    for k in a["model"]:  # live weights, bitwise
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values(), strict=True):
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    wa, ma = ckpt.load_weights(full)
+    wb, mb = ckpt.load_weights(part)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)  # the policy weights (EMA in stage II)
+    assert ma["complete"] and mb["complete"] and ma["step"] == mb["step"] == 4
+    assert _log_without_time(full) == _log_without_time(part)  # every logged loss, step by step
+    if stage == 2:  # the policy is the EMA with LoRA merged: plain OAWAM keys, no peft needed to load
+        assert not any("lora_" in k or "base_layer" in k for k in wa)
+        assert all(torch.equal(a["ema"]["shadow"][k], b["ema"]["shadow"][k]) for k in a["ema"]["shadow"])
+        model, meta = ckpt.load_model(full)
+        assert isinstance(model, OAWAM) and meta["stage"] == 2
+
+
+def test_resume_of_a_finished_run_does_nothing(ds, tmp_path):
+    out = train(get_config("debug", stage=1), steps=2, out_dir=tmp_path / "r", dataset=ds, progress=False)
+    before = _files(out)
+    train(get_config("debug", stage=1), out_dir=out, resume=True, dataset=ds, progress=False)
+    assert _files(out) == before
+
+
+# ---- each stage trains only its groups --------------------------------------------------------------
+def _group(key):
+    return key.split(".")[0]
+
+
+@pytest.mark.parametrize("stage", [0, 1, 2])
+def test_each_stage_trains_only_its_groups(ds, chain, tmp_path, stage):
+    cfg = get_config("debug", stage=stage)
+    if stage == 0:
+        torch.manual_seed(cfg.seed + stage)  # the loop's initial-weight seed: same initial model
+        before = OAWAM(cfg).state_dict()
+        init = None
+    else:
+        init = chain[stage - 1]
+        before, _ = ckpt.load_weights(init)
+    out = train(cfg, steps=2, out_dir=tmp_path / "o", init=init, dataset=ds, half=False, progress=False)
+    after = ckpt.load_train_state(out)["model"]
+    changed = set()
+    for k, v in after.items():
+        base = k.replace(".base_layer", "")
+        if "lora_" in k:
+            assert stage == 2
+            if "lora_B" in k:  # B starts at 0 (LoRA init), so any change is training
+                changed.add("lora") if v.abs().sum() > 0 else None
+            continue
+        if not torch.equal(v, before[base]):
+            changed.add(_group(k))
+    allowed = set(STAGE_GROUPS[stage]) | ({"lora"} if stage == 2 else set())
+    assert changed <= allowed, f"stage {stage} changed {changed - allowed}"
+    # every group the stage trains and the loss reaches moved
+    expect = {0: {"trunk", "lm_head", "slots", "world_head"}, 1: {"slots", "world_head"},
+              2: {"lora", "slots", "world_head", "action_head", "role_attn"}}[stage]
+    assert changed == expect
+    meta = ckpt.read_meta(out)
+    assert meta["stage"] == stage and meta["trainable_params"] > 0
+    if stage:
+        assert meta["init"]["stage"] == stage - 1
+
+
+# ---- schedules ---------------------------------------------------------------------------------------
+def test_lr_schedule_warmup_then_cosine_to_min():
+    total, peak, wf, mf = 105, 2e-3, 0.05, 0.1
+    lrs = [lr_at(s, total, peak, wf, mf) for s in range(total)]
+    w = round(wf * total)
+    assert lrs[:w] == sorted(lrs[:w]) and math.isclose(lrs[w - 1], peak)  # linear warmup reaches the peak
+    assert all(a >= b for a, b in zip(lrs[w:], lrs[w + 1:], strict=False))  # then decays monotonically
+    assert math.isclose(lrs[-1], mf * peak) and min(lrs) >= mf * peak - 1e-15
+    mid = w - 1 + (total - w) // 2  # halfway through the cosine: half-way between peak and min
+    assert math.isclose(lrs[mid], mf * peak + (peak - mf * peak) / 2, rel_tol=1e-9)
+    assert lr_at(0, 1, peak, wf, mf) == peak  # a one-step run still takes one full-LR step
+    assert [round(lr_at(s, 10, 1.0, 0.2, 0.1), 3) for s in range(10)] == [  # the docstring's example
+        0.5, 1.0, 0.966, 0.868, 0.722, 0.55, 0.378, 0.232, 0.134, 0.1]
+
+
+def test_ema_warmup():
+    assert ema_decay_at(0, 0.999) == pytest.approx(0.1)
+    assert ema_decay_at(10**6, 0.999) == 0.999
+    ds_ = [ema_decay_at(s, 0.999) for s in range(50)]
+    assert ds_ == sorted(ds_)
+
+
+def test_logged_schedules_follow_the_loss_module(ds, tmp_path):
+    """The log's weights and mask width are those of `losses.loss_weights` / `losses.mask_width`."""
+    cfg = dataclasses.replace(get_config("debug", stage=0), oa_anneal_frac=0.5)
+    rows = read_log(train(cfg, steps=4, out_dir=tmp_path / "a", dataset=ds, progress=False))
+    widths = [r["mask_width"] for r in rows]
+    assert widths == [mask_width(cfg, s, 4) for s in range(4)] and widths[0] == cfg.hidden
+    assert widths[-1] == cfg.addr_dim and widths == sorted(widths, reverse=True)
+    assert all(r["loss_act"] == 0.0 or r["w_act"] == 0.0 for r in rows) and rows[0]["w_act"] == 0.0
+
+    cfg2 = get_config("debug", stage=2)
+    rows = read_log(train(cfg2, steps=10, out_dir=tmp_path / "b", dataset=ds, progress=False))
+    for r in rows:
+        w = loss_weights(cfg2, r["step"], 10)
+        assert all(r[f"w_{k}"] == pytest.approx(v) for k, v in w.items())
+        assert r["lr"] == pytest.approx(lr_at(r["step"], 10, cfg2.lr[2], cfg2.warmup_frac, cfg2.min_lr_frac))
+        assert {f"loss_{k}" for k in w} <= set(r)  # every named loss, every step
+    comp = [r["w_compose"] for r in rows]
+    assert comp[0] == 0.0 and comp[-1] == pytest.approx(cfg2.lambda_compose) and comp == sorted(comp)
+    assert [r["w_role"] > 0 for r in rows] == [s < 5 for s in range(10)]  # 0.05 for the first half
+
+
+# ---- bad input ----------------------------------------------------------------------------------------
+def test_bad_input_gives_clear_errors_and_leaves_checkpoints_untouched(ds, chain, tmp_path):
+    cfg = get_config("debug", stage=2)
+    existing = train(cfg, steps=2, out_dir=tmp_path / "ex", init=chain[1], dataset=ds, progress=False)
+    before = _files(existing)
+
+    with pytest.raises(TrainError, match="step count must be a positive int, got 0"):
+        train(cfg, steps=0, out_dir=existing, dataset=ds, progress=False)
+    with pytest.raises(TrainError, match="dataset is empty"):
+        train(cfg, steps=2, out_dir=existing, dataset=[], progress=False)
+    other = SampleDataset(get_config("debug"), "train", cache=fake_cache(get_config("debug"), tmp_path / "c2",
+                                                                         shift=0.5))
+    with pytest.raises(ckpt.CheckpointError, match="dataset statistics do not match checkpoint .*action_p01"):
+        train(cfg, steps=2, out_dir=existing, init=chain[1], dataset=other, progress=False)
+    with pytest.raises(ckpt.CheckpointError, match="dataset statistics do not match"):
+        train(cfg, out_dir=existing, resume=True, dataset=other, progress=False)
+    with pytest.raises(TrainError, match="would change its schedule"):
+        train(cfg, steps=7, out_dir=existing, resume=True, dataset=ds, progress=False)
+    with pytest.raises(ckpt.CheckpointError, match="stage=2 but this run has stage=1"):
+        train(get_config("debug", stage=1), out_dir=existing, resume=True, dataset=ds, progress=False)
+    with pytest.raises(FileNotFoundError, match="no checkpoint to resume"):
+        train(cfg, out_dir=tmp_path / "nothing", resume=True, dataset=ds, progress=False)
+
+    bad = tmp_path / "corrupt"  # a corrupted --init checkpoint: clear error, nothing written
+    bad.mkdir()
+    for name, data in _files(chain[0]).items():
+        (bad / name).write_bytes(data)
+    raw = bytearray((bad / ckpt.WEIGHTS).read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (bad / ckpt.WEIGHTS).write_bytes(bytes(raw))
+    with pytest.raises(ckpt.CheckpointError, match="corrupted"):
+        train(get_config("debug", stage=1), steps=2, out_dir=existing, init=bad, dataset=ds, progress=False)
+    lite = tmp_path / "lite_meta"  # a checkpoint of another preset
+    lite.mkdir()
+    for name, data in _files(chain[0]).items():
+        (lite / name).write_bytes(data)
+    meta = json.loads((lite / ckpt.META).read_text())
+    (lite / ckpt.META).write_text(json.dumps(dict(meta, preset="lite")))
+    with pytest.raises(ckpt.CheckpointError, match="preset 'lite' but the config is preset 'debug'"):
+        train(get_config("debug", stage=1), steps=2, out_dir=existing, init=lite, dataset=ds, progress=False)
+
+    assert _files(existing) == before
+    assert not list(existing.glob("*.tmp")) and not list(existing.glob(".*.tmp"))
+
+
+def test_cli_reports_bad_step_count(capsys):
+    from oawam_lite.cli import main
+
+    assert main(["train", "--preset", "debug", "--stage", "1", "--steps", "0"]) == 2
+    assert "step count must be a positive int, got 0 (--steps)" in capsys.readouterr().err

@@ -35,7 +35,7 @@ import hashlib
 import io
 import os
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -168,3 +168,468 @@ def slot_type_mass(alpha: np.ndarray, valid: np.ndarray, target: int, reference:
     for k in range(len(SLOT_TYPES)):
         out[:, k] = alpha[:, kind == k].sum(-1)
     return out
+
+
+# ---- one episode -----------------------------------------------------------------------------------------------
+SETTLE_STEPS = 10  # LIBERO's usual protocol: 10 no-op steps for objects to settle, not counted in the limit
+NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])  # zero motion, gripper open
+
+
+def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, max_steps: int,
+                intervene=None, record: bool = False, track_ee: bool = False, stop_on_success: bool = True) -> dict:
+    """Roll the policy out once from fixed init state `init_state` until success or `max_steps` steps.
+
+    Returns {success, steps, target_lost, target_attn, frames (if record), ee (T, 3) (if track_ee), info}
+    where info is the policy's per-episode record (`policy.episode_info()`). `swap=(i, j)` swaps the cached
+    `intervene(policy, obs)` runs right after the policy's reset (A2's address swap) and its return value is
+    kept as out['intervention']. `stop_on_success=False` runs all `max_steps` steps (equal-length trajectories
+    for the swap comparison)."""
+    seed_everything(seed)
+    obs = env.reset(init_state=init_state)
+    # MuJoCo warm-starts its solver from the previous step's accelerations, which survive a reset inside the
+    # same model: clear them so an episode does not depend on the one run before it in this env
+    env.sim.data.qacc_warmstart[:] = 0
+    # robosuite's gripper model keeps its last command (`current_action`) across resets, so an episode would
+    # start from the previous episode's final gripper command: put it back to its state at construction
+    for robot in env.raw.robots:
+        if hasattr(robot.gripper, "current_action"):
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+    for _ in range(SETTLE_STEPS):
+        obs, _, _, _ = env.step(NOOP)
+    obs0 = obs
+    policy.reset(obs, suite, task, seed=seed)
+    intervention = intervene(policy, obs) if intervene is not None else None
+    frames = [obs["agentview_rgb"]] if record and "agentview_rgb" in obs else []
+    ee = [np.asarray(obs["state"][:3], dtype=np.float64)]
+    success, steps = bool(obs["success"]), 0
+    while steps < max_steps and not (success and stop_on_success):
+        obs, _, done, _ = env.step(policy.select_action(obs))
+        steps += 1
+        success = success or bool(done)
+        if record and "agentview_rgb" in obs:
+            frames.append(obs["agentview_rgb"])
+        ee.append(np.asarray(obs["state"][:3], dtype=np.float64))
+    info = policy.episode_info()
+    out = dict(success=success, steps=steps, target_lost=bool(info.get("target_lost", False)),
+               target_attn=float(info.get("target_attn", float("nan"))), info=info, intervention=intervention,
+               obs0=obs0)
+    if record:
+        out["frames"] = frames
+    if track_ee:
+        out["ee"] = np.stack(ee)
+    return out
+
+
+def save_video(frames: Sequence[np.ndarray], path: Path | str, fps: int = 20) -> Path:
+    """Write agentview frames as .gif or .mp4 (imageio; mp4 needs imageio-ffmpeg, else a .gif is written)."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"video path '{path}' must end in .gif or .mp4")
+    if path.suffix.lower() == ".mp4":
+        try:
+            imageio.mimsave(path, list(frames), fps=fps)
+            return path
+        except Exception:  # no ffmpeg plugin: fall back to a gif beside it
+            path = path.with_suffix(".gif")
+    imageio.mimsave(path, list(frames), duration=1.0 / fps, loop=0)
+    return path
+
+
+# ---- the worker side -------------------------------------------------------------------------------------------
+_WORKER: dict = {}
+
+
+def _policy_for(checkpoint: str):
+    """The worker's policy for `checkpoint` (loaded once per process)."""
+    if _WORKER.get("checkpoint") != checkpoint:
+        import torch
+
+        from .policy import load_policy
+
+        torch.set_num_threads(1)
+        _WORKER["policy"] = load_policy(checkpoint)
+        _WORKER["checkpoint"] = checkpoint
+    return _WORKER["policy"]
+
+
+def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int):
+    from .sim.env import LiberoEnv
+
+    env = LiberoEnv(suite, task, cfg)
+    if axis != "none":
+        from .sim import perturb
+
+        perturb.apply(env, axis, level, seed)
+    return env
+
+
+def _run_job(job: dict) -> list[dict]:
+    """One (checkpoint, suite, task, axis, level) cell: build its env once, run its episodes, return rows."""
+    import torch
+
+    torch.set_num_threads(1)
+    policy = _policy_for(job["checkpoint"])
+    rows = []
+    env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seeds"][0])
+    try:
+        for i, (seed, ep) in enumerate(job["episodes"]):
+            s = episode_seed(seed, job["suite"], job["task"], job["axis"], job["level"], ep)
+            if job["axis"] != "none" and seed != job["seeds"][0]:
+                env.close()
+                env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], seed)
+                job["seeds"] = [seed] + job["seeds"]
+            t0 = time.time()
+            r = run_episode(env, policy, job["suite"], job["task"], ep % job["n_init"], s, job["max_steps"],
+                            record=bool(job.get("video")) and i == 0)
+            if r.get("frames"):
+                save_video(r["frames"], job["video"])
+            rows.append(dict(checkpoint=job["checkpoint_name"], variant=policy.variant, suite=job["suite"],
+                             task=job["task"], axis=job["axis"], level=job["level"], seed=seed, episode=ep,
+                             success=r["success"], steps=r["steps"], preset=policy.cfg.name,
+                             init_state=ep % job["n_init"], target_lost=r["target_lost"],
+                             target_attn=round(r["target_attn"], 4), wall_s=round(time.time() - t0, 2)))
+    finally:
+        env.close()
+    return rows
+
+
+def _spawn_pool(workers: int):
+    import multiprocessing as mp
+
+    return mp.get_context("spawn").Pool(workers, maxtasksperchild=None)
+
+
+def _run_jobs(jobs: list[dict], workers: int, n_episodes: int, desc: str, on_rows) -> None:
+    """Run jobs in-process (workers=1) or over a spawn pool, calling on_rows(rows) as each job finishes."""
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=n_episodes, desc=desc, unit="ep", leave=True, disable=os.environ.get("OAWAM_NO_TQDM") == "1")
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            for j in jobs:
+                rows = j["fn"](j)
+                on_rows(rows)
+                bar.update(len(rows))
+                bar.set_postfix(success=f"{_BAR['k']}/{_BAR['n']}")
+        else:
+            with _spawn_pool(min(workers, len(jobs))) as pool:
+                for rows in pool.imap_unordered(_call_job, jobs):
+                    on_rows(rows)
+                    bar.update(len(rows))
+                    bar.set_postfix(success=f"{_BAR['k']}/{_BAR['n']}")
+    finally:
+        bar.close()
+
+
+_BAR = {"k": 0, "n": 0}
+
+
+def _call_job(job: dict) -> list[dict]:
+    return job["fn"](job)
+
+
+def _split(items: list, parts: int) -> list[list]:
+    parts = max(1, min(parts, len(items)))
+    return [items[i::parts] for i in range(parts)]
+
+
+def _checkpoint_name(checkpoint: Path | str) -> str:
+    """The checkpoint as written in the CSV: relative to the repo when inside it."""
+    from .paths import REPO
+
+    p = Path(checkpoint).resolve()
+    try:
+        return str(p.relative_to(REPO))
+    except ValueError:
+        return str(p)
+
+
+def _check_axis(axis: str, levels: list[int] | None) -> list[int]:
+    if axis == "none":
+        if levels not in (None, [], [0]):
+            raise ValueError(f"--levels {levels} given with axis 'none': unperturbed rollouts have only level 0")
+        return [0]
+    from .sim import perturb
+
+    if axis not in perturb.AXES:
+        import difflib
+
+        close = difflib.get_close_matches(axis, list(perturb.AXES), n=1, cutoff=0.0)
+        raise ValueError(f"unknown axis '{axis}'. Did you mean '{close[0] if close else ''}'? "
+                         f"Valid: ['none'] + {list(perturb.AXES)}")
+    valid = list(perturb.LEVELS[axis])
+    if levels is None:
+        return valid
+    bad = [lv for lv in levels if lv not in valid]
+    if bad:
+        raise ValueError(f"levels {bad} not defined for axis '{axis}': valid levels {valid}")
+    return list(levels)
+
+
+# ---- the public entry points -------------------------------------------------------------------------------------
+def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: list[int] | None = None,
+             episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
+             out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
+             max_steps: int | None = None):
+    """Closed-loop rollouts of `checkpoint` on `suite`; appends one row per episode to `out_csv`.
+
+    For each task (default: the first `cfg.tasks_per_suite` tasks of the suite, those the preset trains on),
+    each level of `axis` (default: all of `sim.perturb.LEVELS[axis]`; axis 'none' = unperturbed) and each seed,
+    episodes 0..episodes-1 start from LIBERO's fixed init states 0..episodes-1 (mod 50) and run until the
+    env's success check or the suite's step limit (`config.SUITE_MAX_STEPS`, or `max_steps`).
+    Returns the new rows as a DataFrame (also appended to `out_csv`, written as each cell finishes).
+    """
+    import pandas as pd
+
+    from .checkpoint import read_meta, resolve
+    from .config import SUITE_MAX_STEPS, SUITES, get_config
+
+    folder = resolve(checkpoint)
+    meta = read_meta(folder)
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite '{suite}'; valid: {list(SUITES)}")
+    if episodes <= 0:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    seeds = list(seeds) or [0]
+    levels = _check_axis(axis, list(levels) if levels is not None else None)
+    cfg = get_config(meta["preset"])
+    from .sim.env import fixed_init_states, task_names
+
+    n_tasks = len(task_names(suite))
+    tasks = list(range(min(cfg.tasks_per_suite, n_tasks))) if tasks is None else list(tasks)
+    bad = [t for t in tasks if not 0 <= t < n_tasks]
+    if bad:
+        raise ValueError(f"tasks {bad} out of range for {suite}: valid 0..{n_tasks - 1}")
+    limit = int(max_steps or SUITE_MAX_STEPS[suite])
+    name = _checkpoint_name(folder)
+    jobs = []
+    for t in tasks:
+        n_init = len(fixed_init_states(suite, t))
+        for lv in levels:
+            eps = [(s, e) for s in seeds for e in range(episodes)]
+            for part in _split(eps, max(1, workers // max(1, len(tasks) * len(levels)))):
+                jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite, task=t,
+                                 axis=axis, level=lv, seeds=sorted({s for s, _ in part}), episodes=part,
+                                 n_init=n_init, max_steps=limit, video=None))
+    if video:
+        jobs[0]["video"] = str(video)
+    out_rows: list[dict] = []
+    _BAR.update(k=0, n=0)
+
+    def on_rows(rows):
+        append_rows(out_csv, rows, ROLLOUT_COLUMNS + ROLLOUT_EXTRA)
+        out_rows.extend(rows)
+        _BAR["k"] += sum(bool(r["success"]) for r in rows)
+        _BAR["n"] += len(rows)
+
+    _run_jobs(jobs, workers, len(tasks) * len(levels) * len(seeds) * episodes,
+              f"eval {meta['variant']} {suite} {axis}", on_rows)
+    df = pd.DataFrame(out_rows, columns=list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA))
+    return df.sort_values(["task", "level", "seed", "episode"]).reset_index(drop=True)
+
+
+def _sig(x: float, digits: int = 6) -> float:
+    """x rounded to `digits` significant digits (CSV-friendly, keeps tiny residuals non-zero)."""
+    return float(f"{x:.{digits}g}")
+
+
+# ---- A2: swap binding ---------------------------------------------------------------------------------------
+def _swap_job(job: dict) -> list[dict]:
+    """One (task) cell of swap binding: per episode an unswapped and a swapped rollout of `horizon` steps."""
+    import torch
+
+    torch.set_num_threads(1)
+    policy = _policy_for(job["checkpoint"])
+    rows, traj = [], []
+    env = _make_env(job["suite"], job["task"], policy.cfg, "none", 0, 0)
+    try:
+        for seed, ep in job["episodes"]:
+            s = episode_seed(seed, job["suite"], job["task"], "swap", 0, ep)
+            init = ep % job["n_init"]
+            base = run_episode(env, policy, job["suite"], job["task"], init, s, job["horizon"], track_ee=True,
+                               stop_on_success=False)
+            names = list(policy.perception.slot_names)
+            i = int(policy.perception.role_target[0])
+            j = policy.swap_partner(s)
+            if j < 1:
+                continue  # a scene with a single object has nothing to swap with
+            sw = run_episode(env, policy, job["suite"], job["task"], init, s, job["horizon"], track_ee=True,
+                             stop_on_success=False, intervene=lambda pol, _obs, j=j: pol.swap_target(j))
+            poses = base["obs0"]["object_poses"]
+            cos, rn, dn = swap_cosine(base["ee"], sw["ee"], poses[names[i]][:3], poses[names[j]][:3])
+            ident = dict(checkpoint=job["checkpoint_name"], variant=policy.variant, suite=job["suite"],
+                         task=job["task"], seed=seed, episode=ep)
+            rows.append(dict(ident, preset=policy.cfg.name, init_state=init, target_slot=i, swap_slot=j,
+                             target_name=names[i], swap_name=names[j], intervention=sw["intervention"],
+                             horizon=job["horizon"], cosine=_sig(cos), residual_norm=_sig(rn),
+                             disp_norm=_sig(dn)))
+            if job.get("traj_csv"):
+                for cond, ee in (("orig", base["ee"]), ("swap", sw["ee"])):
+                    traj += [dict(ident, condition=cond, t=t, x=x, y=y, z=z) for t, (x, y, z) in enumerate(ee)]
+                for cond, name in (("target", names[i]), ("swap_object", names[j])):
+                    x, y, z = poses[name][:3]
+                    traj.append(dict(ident, condition=cond, t=-1, x=x, y=y, z=z))
+    finally:
+        env.close()
+    return [dict(r, _traj=traj if k == 0 else []) for k, r in enumerate(rows)]
+
+
+def swap_binding(checkpoint: Path | str, suite: str = "libero_object", episodes: int = 4, seeds: Sequence[int] = (0,),
+                 tasks: Sequence[int] | None = None, horizon: int = 64, workers: int = 1,
+                 out_csv: Path | str = Path("data/results/swap_binding.csv"),
+                 traj_csv: Path | str | None = Path("data/results/swap_trajectories.csv")):
+    """A2 swap binding of `checkpoint`: one row per episode (columns :data:`SWAP_COLUMNS`) appended to
+    `out_csv`, and the end-effector paths of both rollouts to `traj_csv` (for the top-down plot).
+
+    Each episode: fixed init state e, seed s; rollout 1 as is, rollout 2 with the target slot's address
+    swapped with a distractor's (drawn with s; the reference if there is none) right after reset; both run
+    `horizon` steps (no early stop, so the trajectories align step by step)."""
+    return _cells(checkpoint, suite, episodes, seeds, tasks, workers, _swap_job, dict(horizon=int(horizon),
+                  traj_csv=str(traj_csv) if traj_csv else None), out_csv, SWAP_COLUMNS, "swap binding",
+                  extra_out=(traj_csv, TRAJ_COLUMNS))
+
+
+# ---- App. I diagnostics -------------------------------------------------------------------------------------
+OSC_POS_SCALE = 0.05  # robosuite OSC_POSE: an action of 1 moves the end effector 5 cm in one step (output_max)
+
+
+def probe_batch(model, batch: dict, donor: dict | None, unnormalize, seed: int) -> dict:
+    """Diagnostics of one query batch (B = 1) with fixed flow noise (so only the intervention differs):
+
+    perm_kl: KL(alpha || alpha under a random permutation of the distractor slots, put back in order);
+    action_l2: | sum_h 0.05 m x (a_h - a'_h)[:3] |, the end-effector displacement the two un-normalized chunks
+    disagree on (m); insertion_drift: RMS over the chunk of the normalized action change when one distractor
+    slot of `donor` (another episode's batch) is inserted into the first padding slot.
+    NaN where a probe is impossible (fewer than two distractors; no padding slot or no donor)."""
+    import torch
+
+    from .losses import align_to_original, distractor_augment
+
+    out = dict(perm_kl=float("nan"), action_l2=float("nan"), insertion_drift=float("nan"))
+    g = torch.Generator().manual_seed(seed)
+    H, A = model.cfg.chunk, model.cfg.action_dim
+    noise = torch.randn(1, H, A, generator=g)
+    with torch.no_grad():
+        enc = model.encode(batch)
+        a0 = model.action_head.sample(enc["cond"], None, noise=noise)[0]
+        alpha0 = enc.get("alpha")
+        dm = batch["distractor_mask"][0].bool() if "distractor_mask" in batch else None
+        if dm is not None and int(dm.sum()) >= 2:
+            no_pad = dict(batch, slot_valid=batch["slot_valid"].clone())
+            aug, perm = distractor_augment(no_pad, generator=g)  # B = 1: permutation only (no donor sample)
+            if not bool((perm == torch.arange(perm.shape[1])).all()):
+                enc2 = model.encode(aug)
+                a1 = model.action_head.sample(enc2["cond"], None, noise=noise)[0]
+                if alpha0 is not None:
+                    out["perm_kl"] = alpha_kl(alpha0[0].numpy(), align_to_original(enc2["alpha"], perm)[0].numpy())
+                d = (np.asarray(unnormalize(a0.numpy())) - np.asarray(unnormalize(a1.numpy())))[:, :3]
+                out["action_l2"] = float(np.linalg.norm(OSC_POS_SCALE * d.sum(0)))
+        if donor is not None and dm is not None and (~batch["slot_valid"][0].bool()).any() \
+                and bool(donor["distractor_mask"][0].any()):
+            pair = {}
+            for k, v in batch.items():
+                if isinstance(v, torch.Tensor) and k in donor and donor[k].shape == v.shape:
+                    pair[k] = torch.cat([v, donor[k]], 0)
+            pair["distractor_mask"] = torch.stack([torch.zeros_like(dm), donor["distractor_mask"][0].bool()])
+            aug, _ = distractor_augment(pair, generator=g)
+            ins = {k: v[:1] for k, v in aug.items() if isinstance(v, torch.Tensor)}
+            enc3 = model.encode(ins)
+            a2 = model.action_head.sample(enc3["cond"], None, noise=noise)[0]
+            out["insertion_drift"] = float(((a0 - a2) ** 2).sum(-1).mean().sqrt())
+    return out
+
+
+def _diag_job(job: dict) -> list[dict]:
+    import torch
+
+    torch.set_num_threads(1)
+    policy = _policy_for(job["checkpoint"])
+    cfg = policy.cfg
+    rows, donor = [], None
+    env = _make_env(job["suite"], job["task"], cfg, job["axis"], job["level"], job["episodes"][0][0])
+    try:
+        for seed, ep in job["episodes"]:
+            s = episode_seed(seed, job["suite"], job["task"], job["axis"], job["level"], ep, salt="diag")
+            run_episode(env, policy, job["suite"], job["task"], ep % job["n_init"], s, job["horizon"])
+            recs = [r for r in policy.records if "alpha" in r]
+            probes = [probe_batch(policy.model, r["batch"], donor, policy.unnormalize, s + q)
+                      for q, r in enumerate(policy.records)]
+            mass = [slot_type_mass(r["alpha"], r["batch"]["slot_valid"][0].numpy(), r["role_target"][0],
+                                   r["role_target"][1]) for r in recs]
+            row = dict(checkpoint=job["checkpoint_name"], variant=policy.variant, preset=cfg.name, suite=job["suite"],
+                       task=job["task"], axis=job["axis"], level=job["level"], seed=seed, episode=ep,
+                       queries=len(policy.records),
+                       target_attn=round(policy.episode_info()["target_attn"], 5),
+                       **{k: round(float(np.nanmean([p[k] for p in probes])), 6)
+                          if any(p[k] == p[k] for p in probes) else float("nan")
+                          for k in ("perm_kl", "action_l2", "insertion_drift")})
+            m = np.mean(mass, 0) if mass else np.full((cfg.n_roles, len(SLOT_TYPES)), np.nan)
+            for r in range(cfg.n_roles):
+                for k, st in enumerate(SLOT_TYPES):
+                    row[f"attn_r{r}_{st}"] = round(float(m[r, k]), 5) if r < m.shape[0] else float("nan")
+            rows.append(row)
+            if policy.records:
+                donor = policy.records[0]["batch"]  # the next episode inserts a distractor of this one
+    finally:
+        env.close()
+    return rows
+
+
+def diagnostics(checkpoint: Path | str, suite: str = "libero_object", axis: str = "none",
+                levels: Sequence[int] | None = None, episodes: int = 4, seeds: Sequence[int] = (0,),
+                tasks: Sequence[int] | None = None, horizon: int = 64, workers: int = 1,
+                out_csv: Path | str = Path("data/results/diagnostics.csv")):
+    """App. I diagnostics of `checkpoint`: closed-loop episodes of `horizon` steps; at every model query the
+    batch is probed (:func:`probe_batch`); one row per episode (means over its queries) appended to `out_csv`."""
+    from .checkpoint import read_meta, resolve
+    from .config import get_config
+
+    meta = read_meta(resolve(checkpoint))
+    n_roles = get_config(meta["preset"]).n_roles
+    levels = _check_axis(axis, list(levels) if levels is not None else None)
+    return _cells(checkpoint, suite, episodes, seeds, tasks, workers, _diag_job, dict(horizon=int(horizon), axis=axis),
+                  out_csv, DIAG_COLUMNS + attn_columns(n_roles), "diagnostics", levels=levels)
+
+
+def _cells(checkpoint, suite, episodes, seeds, tasks, workers, fn, extra: dict, out_csv, columns, desc: str,
+           levels: Sequence[int] = (0,), extra_out: tuple | None = None):
+    """Shared driver of swap_binding / diagnostics: one job per (task, level), rows appended as jobs finish."""
+    import pandas as pd
+
+    from .checkpoint import read_meta, resolve
+    from .config import SUITES, get_config
+    from .sim.env import fixed_init_states, task_names
+
+    folder = resolve(checkpoint)
+    meta = read_meta(folder)
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite '{suite}'; valid: {list(SUITES)}")
+    if episodes <= 0:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    cfg = get_config(meta["preset"])
+    n_tasks = len(task_names(suite))
+    tasks = list(range(min(cfg.tasks_per_suite, n_tasks))) if tasks is None else list(tasks)
+    bad = [t for t in tasks if not 0 <= t < n_tasks]
+    if bad:
+        raise ValueError(f"tasks {bad} out of range for {suite}: valid 0..{n_tasks - 1}")
+    jobs = [dict(extra, fn=fn, checkpoint=str(folder), checkpoint_name=_checkpoint_name(folder), suite=suite, task=t,
+                 level=lv, axis=extra.get("axis", "none"), n_init=len(fixed_init_states(suite, t)),
+                 episodes=[(s, e) for s in (list(seeds) or [0]) for e in range(episodes)])
+            for t in tasks for lv in levels]
+    got: list[dict] = []
+
+    def on_rows(rows):
+        traj = [x for r in rows for x in r.pop("_traj", [])]
+        if traj and extra_out and extra_out[0]:
+            append_rows(extra_out[0], traj, extra_out[1])
+        if rows:
+            append_rows(out_csv, rows, columns)
+        got.extend(rows)
+        _BAR["n"] += len(rows)
+
+    _BAR.update(k=0, n=0)
+    _run_jobs(jobs, workers, len(jobs) * episodes * len(list(seeds) or [0]), f"{desc} {meta['variant']}", on_rows)
+    return pd.DataFrame(got, columns=list(columns))

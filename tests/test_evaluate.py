@@ -1,0 +1,159 @@
+"""Tests of closed-loop evaluation: one short real rollout end to end writes a correct CSV row, the same seed
+gives the same episode twice, and the swap-binding / diagnostics math on tiny inputs."""
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from oawam_lite.evaluate import (
+    ROLLOUT_COLUMNS,
+    ROLLOUT_EXTRA,
+    SLOT_TYPES,
+    alpha_kl,
+    episode_seed,
+    slot_type_mass,
+    swap_cosine,
+)
+
+
+def test_swap_cosine_worked_examples():
+    t = np.linspace(0, 1, 10)[:, None]
+    orig = np.hstack([t, 0 * t, 0 * t])
+    p_tgt, p_swap = np.array([0.0, 0.0, 0.9]), np.array([0.2, 0.0, 0.9])  # swapped object lies along +x
+    along = orig + np.hstack([0.1 * t, 0 * t, 0 * t])
+    assert swap_cosine(orig, along, p_tgt, p_swap)[0] == pytest.approx(1.0)
+    against = orig - np.hstack([0.1 * t, 0 * t, 0 * t])
+    assert swap_cosine(orig, against, p_tgt, p_swap)[0] == pytest.approx(-1.0)
+    sideways = orig + np.hstack([0 * t, 0.1 * t, 0 * t])
+    assert swap_cosine(orig, sideways, p_tgt, p_swap)[0] == pytest.approx(0.0, abs=1e-12)
+    cos, rn, dn = swap_cosine(orig, orig, p_tgt, p_swap)  # no deflection at all: no binding
+    assert cos == 0.0 and rn == 0.0 and dn == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="undefined"):
+        swap_cosine(orig, along, p_tgt, p_tgt)
+    with pytest.raises(ValueError, match=r"\(T, 3\)"):
+        swap_cosine(orig[:, :2], along, p_tgt, p_swap)
+
+
+def test_alpha_kl_and_slot_type_mass():
+    rng = np.random.default_rng(0)
+    a = rng.random((4, 6))
+    a /= a.sum(-1, keepdims=True)
+    assert alpha_kl(a, a) == pytest.approx(0.0, abs=1e-12)
+    assert alpha_kl(a, a[:, ::-1]) > 0
+    valid = np.array([1, 1, 1, 1, 0, 0], bool)
+    m = slot_type_mass(a, valid, target=1, reference=2)
+    assert m.shape == (4, len(SLOT_TYPES))
+    np.testing.assert_allclose(m.sum(-1), 1.0)
+    np.testing.assert_allclose(m[:, SLOT_TYPES.index("target")], a[:, 1])
+    np.testing.assert_allclose(m[:, SLOT_TYPES.index("padding")], a[:, 4] + a[:, 5])
+
+
+def test_episode_seed_depends_only_on_identity():
+    s = episode_seed(0, "libero_object", 3, "camera", 2, 5)
+    assert s == episode_seed(0, "libero_object", 3, "camera", 2, 5)
+    assert len({episode_seed(0, "libero_object", 3, "camera", 2, e) for e in range(50)}) == 50
+    assert s != episode_seed(1, "libero_object", 3, "camera", 2, 5)
+    assert 0 <= s < 2**31
+
+
+def test_policy_unit_without_simulator():
+    """The policy on synthetic observations: T-frame history, a query every `replan` steps, actions in range."""
+    from oawam_lite.config import get_config
+    from oawam_lite.dataset import fake_episode, fit_stats
+    from oawam_lite.model import OAWAM
+    from oawam_lite.perception import EpisodePerception
+    from oawam_lite.policy import OAWAMPolicy
+    from oawam_lite.vq import LiteVQ
+
+    torch.manual_seed(0)
+    cfg = get_config("debug", label_encoder="learned")
+    ep = fake_episode(cfg, n_frames=12)
+    stats = fit_stats([ep["actions"]], [np.stack([o["state"] for o in ep["obs"]])])
+    per = EpisodePerception(cfg, LiteVQ(cfg).eval())
+    reset = per.reset
+    per.reset = lambda obs, suite, task_id: reset(obs, bddl=ep["bddl"])  # the fake scene has no BDDL file
+    pol = OAWAMPolicy(OAWAM(cfg), cfg, stats, per, replan=4)
+    pol.reset(ep["obs"][0], "libero_object", 0, seed=3)
+    acts = np.stack([pol.select_action(o) for o in ep["obs"][:10]])
+    assert acts.shape == (10, 7) and len(pol.records) == 3  # queries at steps 0, 4, 8
+    assert set(np.unique(acts[:, 6])) <= {-1.0, 1.0}
+    lo, hi = np.array(stats["action_p01"]), np.array(stats["action_p99"])
+    assert ((acts[:, :6] >= lo - 1e-9) & (acts[:, :6] <= hi + 1e-9)).all()
+    h = pol.history()
+    assert len(h["frames"]) == cfg.history and h["frame_index"] == [6, 7, 8, 9]
+    assert pol.records[0]["batch"]["slot_addr"].shape == (1, cfg.n_slots, cfg.addr_dim)
+    # the addresses are the t=0 ones for the whole episode, and a swap exchanges two rows of them
+    a0 = pol.addr.clone()
+    pol.swap_addresses(1, 2)
+    assert torch.equal(pol.addr[0, 1], a0[0, 2]) and torch.equal(pol.addr[0, 2], a0[0, 1])
+    # same seed -> same actions
+    pol.reset(ep["obs"][0], "libero_object", 0, seed=3)
+    again = np.stack([pol.select_action(o) for o in ep["obs"][:10]])
+    np.testing.assert_array_equal(acts, again)
+    with pytest.raises(ValueError, match="replan"):
+        OAWAMPolicy(pol.model, cfg, stats, per, replan=cfg.chunk + 1)
+
+
+@pytest.fixture(scope="module")
+def debug_checkpoint(tmp_path_factory):
+    """A debug-preset checkpoint (random weights: this tests the machinery, not the policy) and its VQ."""
+    from safetensors.torch import save_file
+
+    from oawam_lite import checkpoint as ckpt
+    from oawam_lite.config import get_config
+    from oawam_lite.model import OAWAM
+    from oawam_lite.vq import LiteVQ
+
+    torch.manual_seed(0)
+    cfg = get_config("debug")
+    root = tmp_path_factory.mktemp("ckpts")
+    stats = {"action_p01": [-0.5] * 6, "action_p99": [0.5] * 6, "state_p01": [-1.0] * 7, "state_p99": [1.0] * 7}
+    folder = ckpt.save(root / "debug_V0_stage2", OAWAM(cfg).state_dict(),
+                       dict(preset="debug", variant="V0", stage=2, step=0, data_stats=stats))
+    save_file(LiteVQ(cfg).state_dict(), str(root / "vq_debug.safetensors"))
+    return folder
+
+
+@pytest.mark.sim
+def test_one_rollout_end_to_end_writes_csv_row_and_repeats(debug_checkpoint, tmp_path):
+    from oawam_lite.evaluate import evaluate
+
+    out = tmp_path / "eval.csv"
+    df = evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out, max_steps=12,
+                  video=tmp_path / "roll.gif")
+    rows = pd.read_csv(out)
+    assert list(rows.columns) == list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA)
+    assert len(rows) == 1 and len(df) == 1
+    r = rows.iloc[0]
+    assert r["checkpoint"].endswith("debug_V0_stage2") and r["variant"] == "V0" and r["preset"] == "debug"
+    assert (r["suite"], r["task"], r["axis"], r["level"], r["seed"], r["episode"]) == ("libero_object", 0, "none",
+                                                                                        0, 0, 0)
+    assert r["init_state"] == 0 and isinstance(bool(r["success"]), bool)
+    assert r["steps"] == 12 or (r["success"] and r["steps"] < 12)  # the limit, unless the env said success
+    assert (tmp_path / "roll.gif").stat().st_size > 0
+    # same checkpoint + same seed -> the same row again (appended, earlier row kept)
+    evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out, max_steps=12)
+    rows = pd.read_csv(out)
+    assert len(rows) == 2
+    cols = ["success", "steps", "init_state", "target_lost", "target_attn"]
+    assert rows.iloc[0][cols].tolist() == rows.iloc[1][cols].tolist()
+
+
+@pytest.mark.sim
+def test_swap_binding_end_to_end(debug_checkpoint, tmp_path):
+    """A2 on one short episode: a row with a finite cosine, the swap reaches the arm, both paths saved."""
+    from oawam_lite.evaluate import SWAP_COLUMNS, TRAJ_COLUMNS, swap_binding
+
+    out, traj = tmp_path / "swap.csv", tmp_path / "traj.csv"
+    swap_binding(debug_checkpoint, "libero_object", episodes=1, tasks=[0], horizon=6, out_csv=out, traj_csv=traj)
+    rows = pd.read_csv(out)
+    assert list(rows.columns) == list(SWAP_COLUMNS) and len(rows) == 1
+    r = rows.iloc[0]
+    assert r["intervention"] == "address" and r["target_slot"] == 1 and r["swap_slot"] >= 2
+    assert r["target_name"] != r["swap_name"] and -1.0 <= r["cosine"] <= 1.0
+    assert r["residual_norm"] > 0  # swapping two addresses changed where the arm went
+    tr = pd.read_csv(traj)
+    assert list(tr.columns) == list(TRAJ_COLUMNS)
+    assert (tr["condition"] == "orig").sum() == (tr["condition"] == "swap").sum() == 7  # t = 0..horizon
+    assert set(tr["condition"]) == {"orig", "swap", "target", "swap_object"}

@@ -54,7 +54,7 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--reps", type=int, default=7)
     p.add_argument("--threads", type=int, default=1)
-    a = p.parse_args(argv)
+    a, _ = p.parse_known_args(argv)  # known only: `oawam bench oa` runs this file with the CLI's argv
     torch.set_num_threads(a.threads)
     base = get_config(a.preset)
     torch.manual_seed(0)

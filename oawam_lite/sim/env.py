@@ -159,6 +159,8 @@ class LiberoEnv:
         # Per-step observation transforms (perturb.transform_obs for noise / language axes).
         self.obs_transforms: list[Callable[[dict], dict]] = []
         self.perturbations: dict[str, tuple[int, int]] = {}  # axis -> (level, seed) applied
+        # Maps a fixed init state of the task's own model onto a rebuilt one (layout perturbation).
+        self.state_adapter: Callable[[np.ndarray], np.ndarray] | None = None
         self._env = None
         self._build()
 
@@ -232,6 +234,8 @@ class LiberoEnv:
                 if not 0 <= int(init_state) < len(states):
                     raise ValueError(f"init_state {init_state} out of range: {self.task_name} has {len(states)}")
                 init_state = states[int(init_state)]
+            if self.state_adapter is not None:
+                init_state = self.state_adapter(np.asarray(init_state, dtype=np.float64))
             self.set_state(np.asarray(init_state, dtype=np.float64))
         for hook in self.post_reset_hooks:
             hook(self)

@@ -226,16 +226,12 @@ def demo_frames(cfg: Config, max_frames: int = 4000, stride: int = 2) -> tuple[n
     from .paths import demos_dir
 
     frames, eps = [], []
-    ep = 0
     for suite in cfg.suites:
         d = demos_dir(cfg.name, suite)
-        files = list_demos(d) if d.exists() else []
-        for path in files:
-            for _i, demo in _iter_demos(path, read_demo):
-                rgb = np.asarray(demo["obs/agentview_rgb"] if "obs/agentview_rgb" in demo else demo["agentview_rgb"])
-                frames.append(rgb[::stride])
-                eps.append(np.full(len(rgb[::stride]), ep))
-                ep += 1
+        for path, i in (list_demos(d) if d.exists() else []):  # (file, demo index) pairs
+            rgb = np.asarray(read_demo(path, i)["agentview_rgb"])[::stride]
+            eps.append(np.full(len(rgb), len(frames)))
+            frames.append(rgb)
     if not frames:
         raise FileNotFoundError(f"no demonstrations for preset '{cfg.name}' under "
                                 f"{[str(demos_dir(cfg.name, s)) for s in cfg.suites]}; run `oawam demos --preset "
@@ -246,15 +242,6 @@ def demo_frames(cfg: Config, max_frames: int = 4000, stride: int = 2) -> tuple[n
         keep.sort()
         f, e = f[keep], e[keep]
     return f, e
-
-
-def _iter_demos(path, read_demo):
-    import h5py
-
-    with h5py.File(path, "r") as h:
-        n = len([k for k in h["data"].keys() if k.startswith("demo_")])
-    for i in range(n):
-        yield i, read_demo(path, i)
 
 
 def code_perplexity(codes: torch.Tensor, n_codes: int) -> float:
@@ -282,16 +269,27 @@ def evaluate_vq(model: LiteVQ, images: torch.Tensor, batch: int = 64) -> dict:
 
 def train_vq(cfg: Config, out: Path | None = None, frames: np.ndarray | None = None,
              episodes: np.ndarray | None = None, steps: int | None = None, batch: int = 32,
-             lr: float = 2e-3, log_every: int = 100) -> dict:
+             lr: float = 2e-3, log_every: int = 100, threads: int | None = 1) -> dict:
     """Train the lite VQ-VAE on agentview frames and save it (safetensors + JSON metrics).
 
     frames (N, C, C, 3) uint8 default to the preset's demos (`demo_frames`); held-out frames are whole
     episodes (10%, seeded) when `episodes` is given, else a random 10% of frames. Returns the metrics dict
-    (held-out reconstruction MSE and perplexity), also written to `<out>.json`.
+    (held-out reconstruction MSE and perplexity), also written to `<out>.json`. `threads` caps torch's CPU
+    threads while training (small convolutions run faster on one thread of a shared machine).
     """
     if cfg.vision_backend != "lite":
         raise ValueError(f"config field 'vision_backend': train_vq trains the lite stand-in only, got "
                          f"{cfg.vision_backend!r} (the paper's VQ-GAN is frozen and pretrained)")
+    old_threads = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        return _train_vq(cfg, out, frames, episodes, steps, batch, lr, log_every)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _train_vq(cfg, out, frames, episodes, steps, batch, lr, log_every) -> dict:
     torch.manual_seed(cfg.seed)
     if frames is None:
         frames, episodes = demo_frames(cfg)

@@ -182,3 +182,44 @@ def test_fake_episode_obs_format():
     assert o["seg"].shape == (C, C) and o["seg"].max() < len(o["seg_names"])
     assert o["state"].shape == (7,) and all(p.shape == (7,) for p in o["object_poses"].values())
     assert ep["actions"].shape == (3, 7)
+
+
+def _demo_episode(cfg, seed):
+    """fake_episode in LIBERO's hdf5 episode layout (data.write_demo_file)."""
+    fe = fake_episode(cfg, 6, seed=seed, n_objects=3)  # ketchup, basket, milk: all in libero_object task 4
+    obs = fe["obs"]
+    names = list(obs[0]["object_poses"])
+    n = len(obs)
+    st = np.stack([o["state"] for o in obs])
+    return dict(actions=fe["actions"].astype(np.float64), states=np.zeros((n, 10)), robot_states=np.zeros((n, 9)),
+                rewards=np.zeros(n, np.uint8), dones=np.eye(n, dtype=np.uint8)[-1],
+                obs=dict(agentview_rgb=np.stack([o["agentview_rgb"] for o in obs]),
+                         eye_in_hand_rgb=np.stack([o["eye_in_hand_rgb"] for o in obs]),
+                         ee_states=st[:, :6], gripper_states=np.stack([st[:, 6], np.zeros(n)], 1),
+                         joint_states=np.zeros((n, 7)), agentview_seg=np.stack([o["seg"] for o in obs]),
+                         object_poses=np.stack([[o["object_poses"][k] for k in names] for o in obs])),
+                attrs=dict(object_names=names, seg_names=obs[0]["seg_names"], seed=seed))
+
+
+def test_build_cache_and_vq_frames_from_demo_files(tmp_path, monkeypatch):
+    from oawam_lite.data import write_demo_file
+    from oawam_lite.dataset import build_cache
+    from oawam_lite.paths import demos_dir
+    from oawam_lite.vq import demo_frames
+
+    monkeypatch.setenv("OAWAM_DATA", str(tmp_path))
+    cfg = get_config("debug")
+    task = "pick_up_the_ketchup_and_place_it_in_the_basket"
+    write_demo_file(demos_dir(cfg.name, "libero_object") / f"{task}_demo.hdf5", [_demo_episode(cfg, s) for s in range(3)],
+                    dict(macros_image_convention="upright", suite="libero_object", task_name=task,
+                         instruction="pick up the ketchup and place it in the basket"))
+    frames, eps = demo_frames(cfg, stride=2)
+    assert frames.shape == (9, cfg.camera_size, cfg.camera_size, 3) and sorted(set(eps.tolist())) == [0, 1, 2]
+    torch.manual_seed(0)
+    root = build_cache(cfg, vq=LiteVQ(cfg).eval(), labels=LabelEncoder(cfg, backend="learned"))
+    index = json.loads((root / "index.json").read_text())
+    assert [e["task_id"] for e in index["episodes"]] == [4, 4, 4] and "SAM 3" in index["backend"]["masks"]
+    ds = SampleDataset(cfg, "train", root)
+    assert len(ds) == 2 * 6 and ds.episodes[0]["valid"].sum() == 4  # robot + 3 objects
+    b = collate([ds[0], ds[7]])
+    assert b["role_target"].tolist() == [[1, 2], [1, 2]]

@@ -105,6 +105,11 @@ def episode_seed(seed: int, suite: str, task: int, axis: str, level: int, episod
     return int.from_bytes(hashlib.sha256(key).digest()[:4], "little") & 0x7FFFFFFF
 
 
+def _sig(x: float, digits: int = 6) -> float:
+    """x rounded to `digits` significant digits (CSV-friendly, keeps tiny residuals non-zero)."""
+    return float(f"{x:.{digits}g}")
+
+
 def seed_everything(s: int) -> None:
     import random
 
@@ -175,15 +180,44 @@ SETTLE_STEPS = 10  # LIBERO's usual protocol: 10 no-op steps for objects to sett
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])  # zero motion, gripper open
 
 
+def _camera_observables(env) -> list:
+    raw = env.raw
+    return [ob for name, ob in raw._observables.items()
+            if name.endswith(("_image", "_segmentation_instance", "_depth"))]
+
+
+def _render_off(env) -> None:
+    """Stop rendering on env steps (the kit's obs then has no image keys); physics and success are unchanged."""
+    for ob in _camera_observables(env):
+        ob.set_enabled(False)
+    env.cameras = False
+
+
+def _render_now(env) -> dict:
+    """Render the current state once and return the full observation (cameras stay off for later steps)."""
+    for ob in _camera_observables(env):
+        ob.set_enabled(True)
+    env.cameras = True
+    env.raw._update_observables(force=True)
+    obs = env.observe(refresh=False)
+    _render_off(env)
+    return obs
+
+
 def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, max_steps: int,
-                intervene=None, record: bool = False, track_ee: bool = False, stop_on_success: bool = True) -> dict:
+                intervene=None, record: bool = False, track_ee: bool = False, stop_on_success: bool = True,
+                lazy_render: bool = True) -> dict:
     """Roll the policy out once from fixed init state `init_state` until success or `max_steps` steps.
 
     Returns {success, steps, target_lost, target_attn, frames (if record), ee (T, 3) (if track_ee), info}
-    where info is the policy's per-episode record (`policy.episode_info()`). `swap=(i, j)` swaps the cached
+    where info is the policy's per-episode record (`policy.episode_info()`).
     `intervene(policy, obs)` runs right after the policy's reset (A2's address swap) and its return value is
     kept as out['intervention']. `stop_on_success=False` runs all `max_steps` steps (equal-length trajectories
-    for the swap comparison)."""
+    for the swap comparison). `lazy_render`: render the cameras only on the steps whose frames the policy will
+    read (`policy.needs_frame`: the T frames before each query), which cuts the simulator's cost ~4x at T=4,
+    chunk 16; the physics, the success check and the policy's inputs are the same as with rendering on.
+    """
+    lazy = lazy_render and not record and env.cameras
     seed_everything(seed)
     obs = env.reset(init_state=init_state)
     # MuJoCo warm-starts its solver from the previous step's accelerations, which survive a reset inside the
@@ -194,21 +228,33 @@ def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, 
     for robot in env.raw.robots:
         if hasattr(robot.gripper, "current_action"):
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
-    for _ in range(SETTLE_STEPS):
-        obs, _, _, _ = env.step(NOOP)
-    obs0 = obs
-    policy.reset(obs, suite, task, seed=seed)
-    intervention = intervene(policy, obs) if intervene is not None else None
-    frames = [obs["agentview_rgb"]] if record and "agentview_rgb" in obs else []
-    ee = [np.asarray(obs["state"][:3], dtype=np.float64)]
-    success, steps = bool(obs["success"]), 0
-    while steps < max_steps and not (success and stop_on_success):
-        obs, _, done, _ = env.step(policy.select_action(obs))
-        steps += 1
-        success = success or bool(done)
-        if record and "agentview_rgb" in obs:
-            frames.append(obs["agentview_rgb"])
-        ee.append(np.asarray(obs["state"][:3], dtype=np.float64))
+    if lazy:
+        _render_off(env)
+    try:
+        for _ in range(SETTLE_STEPS):
+            obs, _, _, _ = env.step(NOOP)
+        if lazy:
+            obs = _render_now(env)
+        obs0 = obs
+        policy.reset(obs, suite, task, seed=seed)
+        intervention = intervene(policy, obs) if intervene is not None else None
+        frames = [obs["agentview_rgb"]] if record and "agentview_rgb" in obs else []
+        ee = [np.asarray(obs["state"][:3], dtype=np.float64)]
+        success, steps = bool(obs["success"]), 0
+        while steps < max_steps and not (success and stop_on_success):
+            obs, _, done, _ = env.step(policy.select_action(obs))
+            steps += 1
+            if lazy and policy.needs_frame(steps):
+                obs = _render_now(env)
+            success = success or bool(done)
+            if record and "agentview_rgb" in obs:
+                frames.append(obs["agentview_rgb"])
+            ee.append(np.asarray(obs["state"][:3], dtype=np.float64))
+    finally:
+        if lazy:
+            for ob in _camera_observables(env):
+                ob.set_enabled(True)
+            env.cameras = True
     info = policy.episode_info()
     out = dict(success=success, steps=steps, target_lost=bool(info.get("target_lost", False)),
                target_attn=float(info.get("target_attn", float("nan"))), info=info, intervention=intervention,
@@ -267,20 +313,17 @@ def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int):
 
 
 def _run_job(job: dict) -> list[dict]:
-    """One (checkpoint, suite, task, axis, level) cell: build its env once, run its episodes, return rows."""
+    """One (checkpoint, suite, task, axis, level, seed) cell: build its env once (perturbed with the run seed,
+    sim.perturb.apply before any reset), run its episodes, return their rows."""
     import torch
 
     torch.set_num_threads(1)
     policy = _policy_for(job["checkpoint"])
     rows = []
-    env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seeds"][0])
+    env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"])
     try:
         for i, (seed, ep) in enumerate(job["episodes"]):
             s = episode_seed(seed, job["suite"], job["task"], job["axis"], job["level"], ep)
-            if job["axis"] != "none" and seed != job["seeds"][0]:
-                env.close()
-                env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], seed)
-                job["seeds"] = [seed] + job["seeds"]
             t0 = time.time()
             r = run_episode(env, policy, job["suite"], job["task"], ep % job["n_init"], s, job["max_steps"],
                             record=bool(job.get("video")) and i == 0)
@@ -290,7 +333,7 @@ def _run_job(job: dict) -> list[dict]:
                              task=job["task"], axis=job["axis"], level=job["level"], seed=seed, episode=ep,
                              success=r["success"], steps=r["steps"], preset=policy.cfg.name,
                              init_state=ep % job["n_init"], target_lost=r["target_lost"],
-                             target_attn=round(r["target_attn"], 4), wall_s=round(time.time() - t0, 2)))
+                             target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2)))
     finally:
         env.close()
     return rows
@@ -409,11 +452,13 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     for t in tasks:
         n_init = len(fixed_init_states(suite, t))
         for lv in levels:
-            eps = [(s, e) for s in seeds for e in range(episodes)]
-            for part in _split(eps, max(1, workers // max(1, len(tasks) * len(levels)))):
-                jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite, task=t,
-                                 axis=axis, level=lv, seeds=sorted({s for s, _ in part}), episodes=part,
-                                 n_init=n_init, max_steps=limit, video=None))
+            for s in seeds:  # a perturbed env is built per (level, seed): apply() happens once, before reset
+                eps = [(s, e) for e in range(episodes)]
+                n_parts = max(1, workers // max(1, len(tasks) * len(levels) * len(seeds)))
+                for part in _split(eps, n_parts):
+                    jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite,
+                                     task=t, axis=axis, level=lv, seed=s, episodes=part, n_init=n_init,
+                                     max_steps=limit, video=None))
     if video:
         jobs[0]["video"] = str(video)
     out_rows: list[dict] = []
@@ -429,11 +474,6 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
               f"eval {meta['variant']} {suite} {axis}", on_rows)
     df = pd.DataFrame(out_rows, columns=list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA))
     return df.sort_values(["task", "level", "seed", "episode"]).reset_index(drop=True)
-
-
-def _sig(x: float, digits: int = 6) -> float:
-    """x rounded to `digits` significant digits (CSV-friendly, keeps tiny residuals non-zero)."""
-    return float(f"{x:.{digits}g}")
 
 
 # ---- A2: swap binding ---------------------------------------------------------------------------------------
@@ -549,7 +589,7 @@ def _diag_job(job: dict) -> list[dict]:
     policy = _policy_for(job["checkpoint"])
     cfg = policy.cfg
     rows, donor = [], None
-    env = _make_env(job["suite"], job["task"], cfg, job["axis"], job["level"], job["episodes"][0][0])
+    env = _make_env(job["suite"], job["task"], cfg, job["axis"], job["level"], job["seed"])
     try:
         for seed, ep in job["episodes"]:
             s = episode_seed(seed, job["suite"], job["task"], job["axis"], job["level"], ep, salt="diag")
@@ -616,9 +656,9 @@ def _cells(checkpoint, suite, episodes, seeds, tasks, workers, fn, extra: dict, 
     if bad:
         raise ValueError(f"tasks {bad} out of range for {suite}: valid 0..{n_tasks - 1}")
     jobs = [dict(extra, fn=fn, checkpoint=str(folder), checkpoint_name=_checkpoint_name(folder), suite=suite, task=t,
-                 level=lv, axis=extra.get("axis", "none"), n_init=len(fixed_init_states(suite, t)),
-                 episodes=[(s, e) for s in (list(seeds) or [0]) for e in range(episodes)])
-            for t in tasks for lv in levels]
+                 level=lv, axis=extra.get("axis", "none"), n_init=len(fixed_init_states(suite, t)), seed=s,
+                 episodes=[(s, e) for e in range(episodes)])
+            for t in tasks for lv in levels for s in (list(seeds) or [0])]
     got: list[dict] = []
 
     def on_rows(rows):

@@ -117,6 +117,14 @@ class OAWAMPolicy:
         self.instruction_override = text[:k] + new + text[k + len(old):]
         return "instruction"
 
+    def needs_frame(self, step: int) -> bool:
+        """Will the observation after `step` steps be one of the T frames of a model query? (Queries happen at
+        steps 0, replan, 2 replan, ...; each reads the frames step-T+1..step.) The env renders only those."""
+        if step <= 0:
+            return True
+        q = -(-step // self.replan) * self.replan  # the next query step at or after `step`
+        return q - step <= self.cfg.history - 1
+
     def select_action(self, obs: dict) -> np.ndarray:
         """The next (7,) env action: from the queue, refilled by one model query every `replan` steps."""
         if not self._episode:

@@ -59,7 +59,7 @@ class Config:
     use_slots: bool = True  # False = holistic baseline: text, VQ, state, actions only
     # ---- other token paths (App. B) ----------------------------------------------------
     image_size: int = 64  # model input frames (paper 256)
-    camera_size: int = 128  # rendered camera size (paper's LIBERO renders 128 -> resized 256)
+    camera_size: int = 64  # rendered camera size; lite renders at model size to keep CPU demos fast (paper 256)
     vq_grid: int = 8  # VQ codes per side (paper 16 -> 256 codes)
     vq_codebook: int = 256  # VQ codebook entries (paper 8192)
     vq_hidden: int = 64  # VQ-VAE conv width (lite stand-in only)
@@ -112,7 +112,7 @@ class Config:
     seed: int = 0
     # ---- data (App. B) -----------------------------------------------------------------
     suites: tuple[str, ...] = ("libero_object",)
-    demos_per_task: int = 20
+    demos_per_task: int = 10  # lite: 10 per task of libero_object (~12 s each on 2 cores); paper 50
     tasks_per_suite: int = 10  # first k tasks of each suite
     demo_max_steps: int = 400
     fast_render: bool = True  # reflection, shadows and anti-aliasing off

@@ -316,8 +316,8 @@ class EpisodePerception:
         m = torch.from_numpy(masks).float()  # (N, S, C, C)
         if C != cfg.image_size:
             m = F.interpolate(m, size=(cfg.image_size, cfg.image_size), mode="area")
-        feat = self.vq.pooled_features(img, m).float()  # (N, S, feat_proj_dim); zero where the mask is empty
-        codes = self.vq.encode(img)  # (N, K)
+        codes, feat = self.vq.tokenize(img, m)  # (N, K), (N, S, feat_proj_dim); zero where the mask is empty
+        feat = feat.float()
         valid = torch.from_numpy(self.valid)
         visible = torch.from_numpy(masks.any((-1, -2))) & valid  # (N, S)
         flags = torch.stack([valid.expand(N, S), visible, torch.zeros(N, S, dtype=torch.bool),

@@ -182,12 +182,19 @@ class LiteVQ(nn.Module):
         img (B, 3, P, P); masks (B, M, P, P) soft or hard in [0, 1] at image resolution.
         Returns f (B, M, feat_proj_dim); an empty mask gives a zero vector.
         """
-        feats = F.interpolate(self.features(img), size=img.shape[-2:], mode="bilinear", align_corners=False)
+        return self.tokenize(img, masks)[1]
+
+    @torch.no_grad()
+    def tokenize(self, img: torch.Tensor, masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One encoder pass for both paths: (codes (B, K) of path I-A, pooled features (B, M, feat_proj_dim))."""
+        fmap = self.features(img)  # (B, feat_dim, G, G)
+        codes = self._quantize(fmap)[1]
+        feats = F.interpolate(fmap, size=img.shape[-2:], mode="bilinear", align_corners=False)
         w = masks.float()  # (B, M, P, P)
         area = w.sum((-1, -2))  # (B, M)
         pooled = torch.einsum("bmhw,bchw->bmc", w, feats) / area.clamp_min(1e-6)[..., None]  # (B, M, feat_dim)
         pooled = pooled * (area > 0)[..., None]
-        return pooled @ self.proj.t()  # (B, M, feat_proj_dim)
+        return codes, pooled @ self.proj.t()  # (B, K), (B, M, feat_proj_dim)
 
 
 # ---- paper backend ------------------------------------------------------------------------------

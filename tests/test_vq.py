@@ -70,6 +70,8 @@ def test_pooled_features_projection_and_empty_mask(trained):
     # pooling over the whole image equals the projected mean of the upsampled features
     full = torch.nn.functional.interpolate(vq.features(x), size=x.shape[-2:], mode="bilinear").mean((-1, -2))
     assert torch.allclose(f[:, 1], full @ vq.proj.t(), atol=1e-5)
+    codes, f2 = vq.tokenize(x, masks)  # one encoder pass for both paths gives the same results
+    assert torch.equal(codes, vq.encode(x)) and torch.allclose(f2, f)
 
 
 def test_bad_input_and_missing_checkpoint(tmp_path, trained):

@@ -73,8 +73,9 @@ class TaskInfo:
     suite: str
     task_id: int
     name: str
-    language: str
+    language: str  # the benchmark's instruction
     bddl_path: str
+    bddl_language: str = ""  # the BDDL file's (:language ...) text, which the env reports as its instruction
     objects: dict = field(default_factory=dict)  # instance name -> category (objects and fixtures)
     obj_of_interest: tuple = ()
     goal: tuple = ()  # ((predicate, arg, ...), ...) lower-case predicates
@@ -124,19 +125,23 @@ def task_info(suite: str, task_id: int) -> TaskInfo:
     path = Path(get_libero_path("bddl_files")) / t.problem_folder / t.bddl_file
     b = parse_bddl(path.read_text())
     return TaskInfo(suite=suite, task_id=task_id, name=t.name, language=t.language, bddl_path=str(path),
+                    bddl_language=b["language"],
                     objects=b["objects"], obj_of_interest=b["obj_of_interest"], goal=b["goal"])
 
 
 @functools.lru_cache(maxsize=1)
 def libero_instructions() -> tuple[str, ...]:
-    """The instructions of all tasks of the four LIBERO suites, in suite and task order."""
+    """The instructions of all tasks of the four LIBERO suites (the benchmark's and the BDDL files' wording,
+    which the env reports), in suite and task order."""
     from libero.libero import benchmark
 
     out = []
     for s in SUITES:
-        b = benchmark.get_benchmark_dict()[s]()
-        out += [b.get_task(i).language for i in range(b.n_tasks)]
-    return tuple(out)
+        n = benchmark.get_benchmark_dict()[s]().n_tasks
+        for i in range(n):
+            info = task_info(s, i)
+            out += [info.language, info.bddl_language]
+    return tuple(x for x in out if x)
 
 
 # ---- path T1: noun phrases and relations --------------------------------------------------------

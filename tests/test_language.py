@@ -135,6 +135,8 @@ def test_text_tokenizer():
     assert (ids[9:] == vl.pad).all()
     assert real[-1] == vl.text_start  # UNK
     assert tok.decode(tok.encode("put the bowl on the plate")) == "put the bowl on the plate"
+    env_text = task_info("libero_spatial", 1).bddl_language  # the env's wording: "Pick the akita black bowl ..."
+    assert "akita" in env_text and tok.encode(env_text).ne(vl.text_start).all()  # no UNK
     with pytest.warns(UserWarning, match="text_max_len"):
         tok.encode(" ".join(["bowl"] * (cfg.text_max_len + 3)))
     with pytest.raises(RuntimeError, match="chameleon"):

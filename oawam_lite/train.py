@@ -739,3 +739,34 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# ---------------------------------------------------------------------------------------------------
+# exercises of notebooks/05_training_stages.ipynb (answers computed by the functions above)
+# ---------------------------------------------------------------------------------------------------
+def _register_exercises() -> None:
+    from .exercises import exercise
+    from .losses import loss_weights
+
+    @exercise("05.role_off", "At which update (0-based) of the lite preset's Stage II is L_role switched off?")
+    def _role_off() -> int:
+        c = get_config("lite", stage=2)
+        return next(s for s in range(c.steps[2]) if loss_weights(c, s, c.steps[2])["role"] == 0.0)
+
+    @exercise("05.peak_lr", "At which update (0-based) does the lite preset's Stage 0 learning rate reach its peak?")
+    def _peak_lr() -> int:
+        c = get_config("lite", stage=0)
+        lrs = [lr_at(s, c.steps[0], c.lr[0], c.warmup_frac, c.min_lr_frac) for s in range(c.steps[0])]
+        return lrs.index(max(lrs))
+
+    @exercise("05.stage1_params", "How many parameters does Stage I train in the lite preset (V0)?")
+    def _stage1_params() -> int:
+        from .model import OAWAM
+
+        with torch.device("meta"):
+            m = OAWAM(get_config("lite", stage=1))
+        set_trainable(m, 1)
+        return sum(p.numel() for p in m.parameters() if p.requires_grad)
+
+
+_register_exercises()

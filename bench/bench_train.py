@@ -1,0 +1,178 @@
+"""Training throughput and peak memory of the `lite` preset, beside a plain causal trunk (App. G).
+
+Each row runs in its own subprocess (so its peak memory is its own) on the same synthetic perception
+cache (`dataset.fake_episode` -> frozen perception -> cache; no simulator needed):
+
+- `plain trunk`: the same trunk size (layers, width, FFN, vocabulary) with OA off (no key mask, no
+  address reset, no SE(3) bias), a plain causal mask, next-token cross-entropy through `lm_head`, every
+  parameter trained with the same AdamW / clipping -- the reference a standard decoder would get;
+- `stage 0`, `stage I`, `stage II`: `oawam_lite.train.train` itself (V0), so the figures include the
+  sampler, collate (sequence and mask building), the OA trunk, the heads, the loss terms (Stage II runs
+  a second forward for L_compose) and the optimizer / EMA;
+- `same, no SE(3) bias`: stage 0 with the optional relative-geometry bias off, to show its share.
+
+Throughput = training tokens per second = B * L / (median seconds per update, first update excluded).
+Peak memory = the subprocess's peak resident set size (ru_maxrss), and its increase over the process
+after imports and data loading. The ratio stage 0 / plain compares like with like (full trunk
+trained in both; goal >= 0.9). Prints, never asserts.
+
+    .venv/bin/python bench/bench_train.py [--preset lite] [--steps 5] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+KINDS = ("plain", "stage0", "stage0-nose3", "stage1", "stage2")
+LABELS = {"plain": "plain causal trunk", "stage0": "OA-WAM stage 0", "stage0-nose3": "  same, no SE(3) bias",
+          "stage1": "OA-WAM stage I", "stage2": "OA-WAM stage II"}
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def build_cache(preset: str, root: Path, n_episodes: int = 4, n_frames: int = 16) -> Path:
+    import torch
+
+    from oawam_lite.config import get_config
+    from oawam_lite.dataset import fake_episode, perceive_episode, write_cache
+    from oawam_lite.language import LabelEncoder
+    from oawam_lite.perception import EpisodePerception
+    from oawam_lite.vq import LiteVQ
+
+    cfg = get_config(preset)
+    torch.manual_seed(0)
+    per = EpisodePerception(cfg, LiteVQ(cfg).eval(), LabelEncoder(cfg, backend="learned"))
+    eps = []
+    for s in range(n_episodes):
+        fe = fake_episode(cfg, n_frames, seed=s)
+        ep = perceive_episode(per, fe["obs"], bddl=fe["bddl"])
+        ep.update(actions=fe["actions"], instruction=fe["instruction"], key=f"bench_{s:02d}")
+        eps.append(ep)
+    return write_cache(cfg, eps, root)
+
+
+def _plain(cfg, ds, steps: int) -> tuple[list[float], int]:
+    """A plain causal decoder of the same size, trained by next-token CE on the same batches."""
+    import dataclasses
+    import math
+
+    import torch
+    import torch.nn.functional as F
+
+    from oawam_lite.dataset import collate
+    from oawam_lite.train import IndexSampler, lr_at, make_optimizer
+    from oawam_lite.trunk import Trunk
+    from oawam_lite.vocab import vocab_layout
+
+    pc = dataclasses.replace(cfg, key_mask=False, reset_hook=False, se3_bias=False, stage=0)
+    V = vocab_layout(pc).size
+    torch.manual_seed(0)
+    model = torch.nn.ModuleDict({"trunk": Trunk(pc, V), "lm_head": torch.nn.Linear(pc.hidden, V, bias=False)})
+    named = list(model.named_parameters())
+    opt = make_optimizer(named, pc)
+    sampler = IndexSampler(len(ds), seed=0)
+    secs, L = [], 0
+    for step in range(steps):
+        t0 = time.perf_counter()
+        batch = collate([ds[i] for i in sampler.next(pc.batch_size)])
+        ids = batch["input_ids"]
+        B, L = ids.shape
+        causal = torch.tril(torch.ones(L, L, dtype=torch.bool))[None].expand(B, L, L)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, steps, pc.lr[0], pc.warmup_frac, pc.min_lr_frac)
+        h = model["trunk"](model["trunk"].embed_tokens(ids), batch["position_ids"], causal)
+        loss = F.cross_entropy(model["lm_head"](h[:, :-1]).flatten(0, 1), ids[:, 1:].flatten())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([p for _, p in named], pc.grad_clip or math.inf)
+        opt.step()
+        secs.append(time.perf_counter() - t0)
+    return secs, L
+
+
+def run_one(kind: str, preset: str, cache: Path, steps: int, threads: int) -> dict:
+    import torch
+
+    from oawam_lite.config import get_config
+    from oawam_lite.dataset import SampleDataset
+    from oawam_lite.train import read_log, train
+
+    torch.set_num_threads(threads)
+    cfg = get_config(preset)
+    ds = SampleDataset(cfg, "train", cache=cache)
+    ds[0]
+    base = _rss_mb()
+    if kind == "plain":
+        secs, L = _plain(cfg, ds, steps)
+        B = cfg.batch_size
+    else:
+        stage = int(kind[len("stage")])
+        with tempfile.TemporaryDirectory() as tmp:
+            c = get_config(preset, stage=stage, se3_bias=not kind.endswith("-nose3"))
+            out = train(c, "V0", steps=steps, out_dir=Path(tmp) / "ck", dataset=ds, progress=False)
+            secs = [float(r["sec"]) for r in read_log(out)]
+            meta = json.loads((out / "meta.json").read_text())
+            B, L = cfg.batch_size, meta["tokens_per_step"] // cfg.batch_size
+    sec = statistics.median(secs[1:] if len(secs) > 1 else secs)
+    return {"kind": kind, "B": B, "L": L, "s_per_step": sec, "tokens_per_s": B * L / sec,
+            "peak_rss_mb": _rss_mb(), "rss_after_setup_mb": base, "threads": threads}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="lite")
+    p.add_argument("--steps", type=int, default=5, help="updates per row (the first one is warm-up)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--kinds", default=",".join(KINDS))
+    p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one row, print JSON
+    p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.one:
+        print("BENCH_JSON " + json.dumps(run_one(a.one, a.preset, Path(a.cache), a.steps, a.threads)))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        cache = build_cache(a.preset, Path(tmp) / "cache")
+        print(f"bench_train: preset={a.preset} synthetic cache built in {time.perf_counter() - t0:.1f} s; "
+              f"{a.steps} updates per row, threads={a.threads}, each row in its own process")
+        rows = []
+        env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
+        for kind in a.kinds.split(","):
+            r = subprocess.run([sys.executable, __file__, "--one", kind, "--preset", a.preset, "--cache", str(cache),
+                                "--steps", str(a.steps), "--threads", str(a.threads)], capture_output=True, text=True,
+                               env=env)
+            line = [x for x in r.stdout.splitlines() if x.startswith("BENCH_JSON ")]
+            if r.returncode or not line:
+                print(f"  {kind}: failed\n{r.stderr[-2000:]}")
+                continue
+            rows.append(json.loads(line[-1][len("BENCH_JSON "):]))
+    if not rows:
+        return
+    plain = next((r for r in rows if r["kind"] == "plain"), None)
+    print(f"  {'row':22s} {'B x L':>9s} {'s/update':>9s} {'tokens/s':>9s} {'vs plain':>8s} "
+          f"{'peak RSS MB':>11s} {'(+ over setup)':>14s}")
+    for r in rows:
+        ratio = f"{r['tokens_per_s'] / plain['tokens_per_s']:.2f}" if plain else "-"
+        print(f"  {LABELS[r['kind']]:22s} {r['B']:>4d} x {r['L']:<4d}{r['s_per_step']:>9.3f} {r['tokens_per_s']:>9.0f} "
+              f"{ratio:>8s} {r['peak_rss_mb']:>11.0f} {r['peak_rss_mb'] - r['rss_after_setup_mb']:>+14.0f}")
+    s0 = next((r for r in rows if r["kind"] == "stage0"), None)
+    if plain and s0:
+        print(f"  throughput ratio stage 0 / plain trunk = {s0['tokens_per_s'] / plain['tokens_per_s']:.3f} "
+              f"(goal >= 0.9; both train the full trunk on the same batches)")
+    peak = max(r["peak_rss_mb"] for r in rows)
+    print(f"  peak memory of any row: {peak / 1024:.2f} GB (goal: lite training under ~6 GB)")
+
+
+if __name__ == "__main__":
+    main()

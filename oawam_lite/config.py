@@ -112,7 +112,7 @@ class Config:
     seed: int = 0
     # ---- data (App. B) -----------------------------------------------------------------
     suites: tuple[str, ...] = ("libero_object",)
-    demos_per_task: int = 10  # lite: 10 per task of libero_object (~12 s each on 2 cores); paper 50
+    demos_per_task: int = 5  # lite: 5 per task of libero_object (software EGL rendering costs ~20 CPU-s a demo); paper 50
     tasks_per_suite: int = 10  # first k tasks of each suite
     demo_max_steps: int = 400
     fast_render: bool = True  # reflection, shadows and anti-aliasing off

@@ -673,3 +673,21 @@ def _cells(checkpoint, suite, episodes, seeds, tasks, workers, fn, extra: dict, 
     _BAR.update(k=0, n=0)
     _run_jobs(jobs, workers, len(jobs) * episodes * len(list(seeds) or [0]), f"{desc} {meta['variant']}", on_rows)
     return pd.DataFrame(got, columns=list(columns))
+
+
+# ---- exercise checkers for notebook 07 (expected answers computed here) ------------------------------------------
+def _register_exercises() -> None:
+    from .exercises import exercise
+
+    @exercise("07.swap_cosine", "The arm's mean residual under the swap is (0.03, 0.04, 0) m; the swapped object "
+              "lies at (0.1, 0, 0) m from the target. What is the swap-binding cosine?", tol=1e-3)
+    def _c() -> float:
+        return swap_cosine(np.zeros((1, 3)), np.array([[0.03, 0.04, 0.0]]), np.zeros(3), np.array([0.1, 0, 0]))[0]
+
+    @exercise("07.kl_uniform", "KL(p || q) for one role query with p = (1, 0) and q = (0.5, 0.5) (natural log)?",
+              tol=1e-3)
+    def _k() -> float:
+        return alpha_kl(np.array([[1.0, 0.0]]), np.array([[0.5, 0.5]]))
+
+
+_register_exercises()

@@ -258,3 +258,23 @@ def load_policy(checkpoint_path: Path | str, replan: int | None = None, euler_st
     perception = EpisodePerception(cfg, load_vq(cfg, find_vq(checkpoint_path, cfg, meta)))
     return OAWAMPolicy(model, cfg, meta["data_stats"], perception, replan, euler_steps,
                        variant=str(meta.get("variant", "V0")))
+
+
+# ---- exercise checkers for notebook 06 (expected answers computed here) ------------------------------------------
+def _register_exercises() -> None:
+    from .config import SUITE_MAX_STEPS, get_config, preset_from_env
+    from .exercises import exercise
+
+    @exercise("06.n_queries", "How many model queries does an episode make that runs libero_object's full step "
+              "limit with one query every cfg.chunk steps (the notebook's preset)?")
+    def _q() -> int:
+        return n_queries(SUITE_MAX_STEPS["libero_object"], get_config(preset_from_env()).chunk)
+
+    @exercise("06.rendered_per_chunk", "With T history frames and a query every H steps, how many of the H "
+              "observations between two queries does the env have to render (the notebook's preset)?")
+    def _r() -> int:
+        c = get_config(preset_from_env())
+        return min(c.history, c.chunk)
+
+
+_register_exercises()

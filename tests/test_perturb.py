@@ -112,3 +112,20 @@ def test_image_axes_change_rendered_pixels():
         assert set(env.perturbations) == {"camera", "light", "background", "noise", "language"}
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_clear_restores_the_scene():
+    from oawam_lite.sim.env import LiberoEnv
+
+    env = LiberoEnv("libero_object", 0, get_config("debug"))
+    try:
+        base = env.reset(seed=1)["agentview_rgb"]
+        for axis in ("camera", "light", "background", "noise"):
+            perturb.apply(env, axis, 3, seed=1)
+        assert np.abs(env.reset(seed=1)["agentview_rgb"].astype(int) - base).mean() > 5
+        perturb.clear(env)
+        np.testing.assert_array_equal(env.reset(seed=1)["agentview_rgb"], base)
+        perturb.apply(env, "camera", 5, seed=1)  # a cleared env takes a new level
+    finally:
+        env.close()

@@ -84,3 +84,51 @@ def test_100_resets_grow_memory_less_than_100mb():
     finally:
         env.close()
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss > 0
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_debug_demos_layout_and_resume_after_interrupt(tmp_path, monkeypatch):
+    import h5py
+
+    import oawam_lite.sim.demos as demos
+    from oawam_lite.data import list_demos, read_demo
+
+    cfg = get_config("debug")
+    written = []
+    real = demos.write_demo_file
+
+    def killed_after_first(path, eps, attrs):
+        out = real(path, eps, attrs)
+        written.append(path)
+        if len(written) == 1:
+            raise KeyboardInterrupt  # the run is stopped right after its first demo
+        return out
+
+    monkeypatch.setattr(demos, "write_demo_file", killed_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        demos.generate_suite(cfg, "libero_object", per_task=2, out_dir=tmp_path)
+    assert not list(tmp_path.glob("*_demo.hdf5")) and len(list(tmp_path.rglob(".parts/*/demo_*.hdf5"))) == 1
+    paths = demos.generate_suite(cfg, "libero_object", per_task=2, out_dir=tmp_path)
+    assert len(written) == 2, "the resumed run must record only the missing demo"
+    assert [p.name for p in paths] == ["pick_up_the_alphabet_soup_and_place_it_in_the_basket_demo.hdf5"]
+    assert not (tmp_path / ".parts").exists() and len(list_demos(tmp_path)) == 2
+    c = cfg.camera_size
+    with h5py.File(paths[0], "r") as f:  # LIBERO's keys and shapes, read with plain h5py
+        g = f["data/demo_0"]
+        n = g["actions"].shape[0]
+        assert g["actions"].shape == (n, 7) and g["states"].shape[0] == n and g["robot_states"].shape == (n, 9)
+        assert g["rewards"][-1] == 1 and g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0
+        assert g["obs/agentview_rgb"].shape == (n, c, c, 3) and g["obs/eye_in_hand_rgb"].shape == (n, c, c, 3)
+        assert g["obs/ee_states"].shape == (n, 6) and g["obs/gripper_states"].shape == (n, 2)
+        assert g["obs/joint_states"].shape == (n, 7) and g["obs/agentview_seg"].shape == (n, c, c)
+        assert "env_args" in f["data"].attrs and "bddl_file_content" in f["data"].attrs
+        assert int(f["data"].attrs["expert_failures"]) >= 0
+        seeds = [int(f[f"data/demo_{i}"].attrs["seed"]) for i in range(2)]
+    assert len(set(seeds)) == 2
+    d = read_demo(paths[0], 1)
+    assert d["object_poses"].shape[1:] == (len(d["object_names"]), 7) and "alphabet_soup_1" in d["object_names"]
+    # the episode ends with the soup inside the basket region: the expert's demos are successes
+    assert np.isin(d["seg_names"].index("alphabet_soup_1"), d["agentview_seg"][0])
+    # a second run finds everything done and records nothing
+    assert demos.generate_suite(cfg, "libero_object", per_task=2, out_dir=tmp_path) == paths and len(written) == 2

@@ -223,9 +223,28 @@ class ScriptedExpert:
             score = min(clear, 0.06) - 0.01 * k - 0.2 * width
             if score > best_score:
                 best, best_score = yaw, score
-        if best is None:  # too wide every way: grasp across the minor axis at the edge
-            best = major + np.pi / 2
+        if best is None:  # too wide every way (bowls, plates): pinch the rim
+            return self._rim_grasp(pts, centre, near)
         return np.array([centre[0], centre[1], gz]), float(best), pts
+
+    def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray):
+        """Grip site on the rim wall, fingers radial (either side of the wall), wall nearest the robot first."""
+        top = pts[:, 2].max()
+        rim = pts[pts[:, 2] > top - 0.015]
+        base = self.env.sim.data.xpos[self.env.sim.model._model.body(self.env.raw.robots[0].robot_model.root_body).id]
+        best, best_score = None, -np.inf
+        for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+            u = np.array([np.cos(ang), np.sin(ang)])
+            r = np.max((rim[:, :2] - centre) @ u)  # outer rim radius along u
+            g = centre + u * (r - 0.012)
+            fingers = g + np.outer([-0.03, 0.03], u)
+            clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
+            toward = -np.dot(u, (centre - base[:2]) / max(np.linalg.norm(centre - base[:2]), 1e-6))
+            score = min(clear, 0.05) + 0.02 * toward
+            if score > best_score:
+                best, best_score = (g, ang), score
+        g, ang = best
+        return np.array([g[0], g[1], top - 0.02]), float(ang), pts
 
     # ------------------------------------------------------------ plans
     def _make_plan(self) -> list[tuple]:
@@ -289,7 +308,9 @@ class ScriptedExpert:
         else:
             self.failed_reason = f"could not lift {obj}"
             return
-        xy, release_z, clear_z = self._target_place(target, pred, object_points(self.env, obj), self.ee()[2])
+        held = object_points(self.env, obj)
+        xy, release_z, clear_z = self._target_place(target, pred, held, self.ee()[2])
+        xy = xy + (self.ee()[:2] - xy_frame(held)[0])  # keep the grip's offset from the object's centre
         yield from self.move(np.r_[xy, clear_z], yaw, CLOSE, vmax=p.v_carry, max_steps=80)
         yield from self.move(np.r_[xy, release_z], yaw, CLOSE, vmax=0.4, max_steps=40)
         yield from self.grip(OPEN)

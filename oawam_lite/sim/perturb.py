@@ -426,10 +426,13 @@ def apply(env, axis: str, level: int, seed: int = 0) -> dict:
     """
     check(axis, level)
     if axis in env.perturbations:
-        raise ValueError(f"axis '{axis}' is already applied to {env!r}; build a fresh env to change its level")
+        raise ValueError(f"axis '{axis}' is already applied to {env!r}; call perturb.clear(env) first")
     rng = _rng(axis, level, seed)
+    if not env.perturbations:
+        env._perturb_base = _snapshot(env)
     if axis == "layout":
         info = _layout(env, level, rng, seed)
+        env._perturb_base = _snapshot(env)
         for a, (lv, sd) in list(env.perturbations.items()):  # a rebuild drops model-parameter changes
             if a in MODEL_AXES:
                 APPLY[a](env, lv, _rng(a, lv, sd))
@@ -443,3 +446,29 @@ def apply(env, axis: str, level: int, seed: int = 0) -> dict:
             info = dict(kind=NOISE_KINDS[int(seed) % len(NOISE_KINDS)])
     env.perturbations[axis] = (level, seed)
     return info
+
+
+_SNAP = ("cam_pos", "cam_quat", "light_diffuse", "light_ambient", "light_specular", "light_dir", "mat_rgba", "mat_texid")
+
+
+def _snapshot(env) -> dict:
+    m = env.sim.model._model
+    return {k: getattr(m, k).copy() for k in _SNAP}
+
+
+def clear(env) -> None:
+    """Undo every perturbation on `env` (model parameters restored, hooks and transforms removed;
+    a layout perturbation rebuilds the task's own BDDL). The next `reset` is unperturbed."""
+    from .env import bddl_path
+
+    if "layout" in env.perturbations:
+        env.rebuild(bddl_path(env.suite, env.task_id))
+        env.state_adapter = None
+    elif getattr(env, "_perturb_base", None) is not None:
+        m = env.sim.model._model
+        for k, v in env._perturb_base.items():
+            getattr(m, k)[...] = v
+    env.post_reset_hooks.clear()
+    env.obs_transforms.clear()
+    env.perturbations.clear()
+    env._perturb_base = None

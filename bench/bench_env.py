@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--task", type=int, default=0)
-    a = ap.parse_args()
+    a, _ = ap.parse_known_args()  # `oawam bench env` passes its own argv through
     default = ms_per_step(False, a.steps, a.size, a.suite, a.task)
     fast = ms_per_step(True, a.steps, a.size, a.suite, a.task)
     print(f"{a.suite} task {a.task}, {a.steps} steps, 2 cameras {a.size}x{a.size} + agentview instance segmentation")

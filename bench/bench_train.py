@@ -11,7 +11,9 @@ cache (`dataset.fake_episode` -> frozen perception -> cache; no simulator needed
   a second forward for L_compose) and the optimizer / EMA;
 - `same, no SE(3) bias`: stage 0 with the optional relative-geometry bias off, to show its share.
 
-Throughput = training tokens per second = B * L / (median seconds per update, first update excluded).
+Throughput = training tokens per second = B * L / (median seconds per update, first update excluded),
+both by wall time and by the process's CPU time (with 1 thread the CPU time is what an idle core gives;
+it does not move when other processes load a shared machine).
 Peak memory = the subprocess's peak resident set size (ru_maxrss), and its increase over the process
 after imports and data loading. The ratio stage 0 / plain compares like with like (full trunk
 trained in both; goal >= 0.9). Prints, never asserts.
@@ -62,7 +64,7 @@ def build_cache(preset: str, root: Path, n_episodes: int = 4, n_frames: int = 16
     return write_cache(cfg, eps, root)
 
 
-def _plain(cfg, ds, steps: int) -> tuple[list[float], int]:
+def _plain(cfg, ds, steps: int) -> tuple[list[float], list[float], int]:
     """A plain causal decoder of the same size, trained by next-token CE on the same batches."""
     import dataclasses
     import math
@@ -82,9 +84,9 @@ def _plain(cfg, ds, steps: int) -> tuple[list[float], int]:
     named = list(model.named_parameters())
     opt = make_optimizer(named, pc)
     sampler = IndexSampler(len(ds), seed=0)
-    secs, L = [], 0
+    secs, cpus, L = [], [], 0
     for step in range(steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         batch = collate([ds[i] for i in sampler.next(pc.batch_size)])
         ids = batch["input_ids"]
         B, L = ids.shape
@@ -98,7 +100,8 @@ def _plain(cfg, ds, steps: int) -> tuple[list[float], int]:
         torch.nn.utils.clip_grad_norm_([p for _, p in named], pc.grad_clip or math.inf)
         opt.step()
         secs.append(time.perf_counter() - t0)
-    return secs, L
+        cpus.append(time.process_time() - c0)
+    return secs, cpus, L
 
 
 def run_one(kind: str, preset: str, cache: Path, steps: int, threads: int) -> dict:
@@ -114,18 +117,21 @@ def run_one(kind: str, preset: str, cache: Path, steps: int, threads: int) -> di
     ds[0]
     base = _rss_mb()
     if kind == "plain":
-        secs, L = _plain(cfg, ds, steps)
+        secs, cpus, L = _plain(cfg, ds, steps)
         B = cfg.batch_size
     else:
         stage = int(kind[len("stage")])
         with tempfile.TemporaryDirectory() as tmp:
             c = get_config(preset, stage=stage, se3_bias=not kind.endswith("-nose3"))
             out = train(c, "V0", steps=steps, out_dir=Path(tmp) / "ck", dataset=ds, progress=False)
-            secs = [float(r["sec"]) for r in read_log(out)]
+            log = read_log(out)
+            secs, cpus = [float(r["sec"]) for r in log], [float(r["cpu_sec"]) for r in log]
             meta = json.loads((out / "meta.json").read_text())
             B, L = cfg.batch_size, meta["tokens_per_step"] // cfg.batch_size
     sec = statistics.median(secs[1:] if len(secs) > 1 else secs)
-    return {"kind": kind, "B": B, "L": L, "s_per_step": sec, "tokens_per_s": B * L / sec,
+    cpu = statistics.median(cpus[1:] if len(cpus) > 1 else cpus)
+    return {"kind": kind, "B": B, "L": L, "s_per_step": sec, "tokens_per_s": B * L / sec, "cpu_s_per_step": cpu,
+            "cpu_tokens_per_s": B * L / cpu,
             "peak_rss_mb": _rss_mb(), "rss_after_setup_mb": base, "threads": threads}
 
 
@@ -160,16 +166,20 @@ def main(argv=None) -> None:
     if not rows:
         return
     plain = next((r for r in rows if r["kind"] == "plain"), None)
-    print(f"  {'row':22s} {'B x L':>9s} {'s/update':>9s} {'tokens/s':>9s} {'vs plain':>8s} "
-          f"{'peak RSS MB':>11s} {'(+ over setup)':>14s}")
+    print(f"  {'row':22s} {'B x L':>9s} {'wall s/upd':>10s} {'tokens/s':>8s} {'CPU s/upd':>9s} {'CPU tok/s':>9s} "
+          f"{'vs plain':>8s} {'peak RSS MB':>11s} {'(+ setup)':>9s}")
     for r in rows:
-        ratio = f"{r['tokens_per_s'] / plain['tokens_per_s']:.2f}" if plain else "-"
-        print(f"  {LABELS[r['kind']]:22s} {r['B']:>4d} x {r['L']:<4d}{r['s_per_step']:>9.3f} {r['tokens_per_s']:>9.0f} "
-              f"{ratio:>8s} {r['peak_rss_mb']:>11.0f} {r['peak_rss_mb'] - r['rss_after_setup_mb']:>+14.0f}")
+        ratio = f"{r['cpu_tokens_per_s'] / plain['cpu_tokens_per_s']:.2f}" if plain else "-"
+        print(f"  {LABELS[r['kind']]:22s} {r['B']:>4d} x {r['L']:<4d}{r['s_per_step']:>10.3f} {r['tokens_per_s']:>8.0f} "
+              f"{r['cpu_s_per_step']:>9.3f} {r['cpu_tokens_per_s']:>9.0f} {ratio:>8s} {r['peak_rss_mb']:>11.0f} "
+              f"{r['peak_rss_mb'] - r['rss_after_setup_mb']:>+9.0f}")
     s0 = next((r for r in rows if r["kind"] == "stage0"), None)
     if plain and s0:
-        print(f"  throughput ratio stage 0 / plain trunk = {s0['tokens_per_s'] / plain['tokens_per_s']:.3f} "
+        print(f"  throughput ratio stage 0 / plain trunk = {s0['cpu_tokens_per_s'] / plain['cpu_tokens_per_s']:.3f} "
+              f"by CPU time, {s0['tokens_per_s'] / plain['tokens_per_s']:.3f} by wall time "
               f"(goal >= 0.9; both train the full trunk on the same batches)")
+    print("  (CPU time = this process's CPU seconds per update: with 1 thread it is the wall time an idle core "
+          "would give, and it does not move with the load other processes put on the machine)")
     peak = max(r["peak_rss_mb"] for r in rows)
     print(f"  peak memory of any row: {peak / 1024:.2f} GB (goal: lite training under ~6 GB)")
 

@@ -616,7 +616,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     try:
         model.train()
         for step in range(start, end):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             idx = sampler.next(cfg.batch_size * d.world)[d.rank::d.world]
             batch = _to_device(collate([dataset[i] for i in idx]), d.device)
             if "input_ids" in batch:
@@ -648,16 +648,19 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
             vals = {k: float(v.detach()) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
             vals = _allreduce_mean(vals, d)
             row = {"step": step, "lr": lr, **{f"loss_{k}" if k != "total" else "loss": v for k, v in vals.items()}}
-            row.update({f"w_{k}": float(v) for k, v in loss_weights(cfg, step, total).items()})
+            weights = loss_weights(cfg, step, total)
+            row.update({f"w_{k}": float(v) for k, v in weights.items()})
             row.update(grad_norm=float(gn), mask_width=mw if mw is not None else "",
-                       ema_decay=ema_d if ema_d is not None else "", sec=round(time.perf_counter() - t0, 4))
+                       ema_decay=ema_d if ema_d is not None else "", sec=round(time.perf_counter() - t0, 4),
+                       cpu_sec=round(time.process_time() - c0, 4))
             log.add(row)
             for k, v in vals.items():
                 run_means[k] = v if k not in run_means else 0.9 * run_means[k] + 0.1 * v
             if bar is not None:
                 bar.update(1)
+                # running means of the total and of every term that is weighted in at this step
                 bar.set_postfix({k: f"{v:.3g}" for k, v in sorted(run_means.items(), key=lambda kv: kv[0] != "total")
-                                 if k == "total" or abs(v) > 0}, refresh=False)
+                                 if k == "total" or weights.get(k, 0.0) > 0}, refresh=False)
             if save_every and (step + 1) % save_every == 0 and step + 1 < end:
                 save(step + 1)
         save(end)

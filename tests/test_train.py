@@ -56,7 +56,7 @@ def _files(folder):
 
 
 def _log_without_time(folder):
-    return [{k: v for k, v in r.items() if k != "sec"} for r in read_log(folder)]
+    return [{k: v for k, v in r.items() if k not in ("sec", "cpu_sec")} for r in read_log(folder)]
 
 
 # ---- exact resume ----------------------------------------------------------------------------------

@@ -570,6 +570,10 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                        init=None if init_meta is None else dict(path=str(init), preset=init_meta["preset"],
                                                                 variant=init_meta["variant"],
                                                                 stage=init_meta["stage"], step=init_meta["step"]),
+                       data=dict(n_samples=len(dataset), n_episodes=len(getattr(dataset, "episodes", [])) or None,
+                                 backend=ckpt.jsonable(getattr(dataset, "backend", None)),
+                                 cache=ckpt.jsonable(getattr(dataset, "root", None))),
+                       vq_path=ckpt.jsonable(getattr(dataset, "vq_path", None)),
                        world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_size,
                        git=ckpt.git_commit())
     if prev_meta and state is not None:
@@ -605,6 +609,18 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                     tokens_per_step=n_tokens)
         log.write()
         ckpt.save(out_dir, policy, meta, train_state=train_state, half=half)
+
+    active = any(v > 0 for s in sorted({0, total // 2, total - 1}) for v in loss_weights(cfg, s, total).values())
+    if not active and start == 0:  # e.g. no-world or holistic in Stage I, whose only loss (L_world) is off
+        msg = (f"variant {variant_name} has no loss term weighted in for stage {stage}: nothing to train; the "
+               f"checkpoint holds the starting (--init) weights unchanged")
+        warnings.warn(msg, stacklevel=2)
+        meta_common["skipped"] = msg
+        try:
+            save(total)
+        finally:
+            log.close()
+        return out_dir
 
     bar = None
     if progress and d.main:

@@ -221,6 +221,19 @@ def test_bad_input_gives_clear_errors_and_leaves_checkpoints_untouched(ds, chain
     assert not list(existing.glob("*.tmp")) and not list(existing.glob(".*.tmp"))
 
 
+@pytest.mark.filterwarnings("ignore:--init checkpoint is variant")
+def test_stage_without_any_loss_is_skipped_with_the_init_weights(ds, chain, tmp_path):
+    """no-world in Stage I: its only loss (L_world) is off, so there is nothing to train."""
+    with pytest.warns(UserWarning, match="no loss term weighted in for stage 1"):
+        out = train(get_config("debug", stage=1), "no-world", steps=5, out_dir=tmp_path / "nw", init=chain[0],
+                    dataset=ds, half=False, progress=False)
+    meta = ckpt.read_meta(out)
+    assert meta["skipped"] and meta["complete"] and meta["step"] == 5 and read_log(out) == []
+    a, _ = ckpt.load_weights(out)
+    b, _ = ckpt.load_weights(chain[0])
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_cli_reports_bad_step_count(capsys):
     from oawam_lite.cli import main
 

@@ -253,9 +253,55 @@ class ScriptedExpert:
             pred = g[0].lower()
             if pred in ("in", "on") and len(g) == 3:
                 plan.append(("pick_place", g[1], g[2], pred))
+            elif pred == "turnon" and len(g) == 2 and self._knob(g[1]) is not None:
+                plan.append(("turn_on", g[1]))
             else:
                 plan.append(("unsupported", *g))
         return plan
+
+    def _knob(self, name: str):
+        """(hinge joint id, on threshold) of fixture `name`'s turn-on knob (a vertical hinge), or None."""
+        raw = self.env.raw
+        obj = raw.fixtures_dict.get(name) or raw.objects_dict.get(name)
+        arts = getattr(obj, "object_properties", {}).get("articulation", {}) if obj is not None else {}
+        if "default_turnon_ranges" not in arts:
+            return None
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        for b in body_subtree(m, m.body(obj.root_body).id):
+            for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+                axis = d.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
+                if m.jnt_type[j] == 3 and abs(axis[2]) > 0.9:
+                    return int(j), float(min(arts["default_turnon_ranges"])) * np.sign(axis[2])
+        return None
+
+    def turn_on(self, name: str) -> Iterator[np.ndarray]:
+        """Grip the knob's raised ridge from above and twist the hand about z past the on threshold."""
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        j, thresh = self._knob(name)
+        b = m.jnt_bodyid[j]
+        pts = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom)
+                              if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0])
+        top = pts[:, 2].max()
+        ridge = pts[pts[:, 2] > top - 0.025]
+        centre, axes, _ = xy_frame(ridge)
+        yaw0 = float(np.arctan2(axes[1, 1], axes[1, 0]))  # fingers across the ridge (its minor axis)
+        g = np.r_[centre, top - 0.015]
+        qa = m.jnt_qposadr[j]
+        for _attempt in range(2):
+            yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], top + 0.1)], yaw0, OPEN, max_steps=30)
+            yield from self.move(np.r_[g[:2], top + 0.06], yaw0, OPEN)
+            yield from self.move(g, yaw0, OPEN, vmax=0.4, max_steps=40)
+            yield from self.grip(CLOSE)
+            turn = np.sign(thresh) if thresh != 0 else 1.0
+            for _k in range(1, 40):  # twist in small yaw increments (the error is wrapped to +-pi/2)
+                target_yaw = self.finger_axis_angle() + turn * 0.25
+                yield self._action(g, target_yaw, CLOSE, 0.3)
+                if d.qpos[qa] * turn > abs(thresh) + 0.2:
+                    break
+            yield from self.grip(OPEN)
+            yield from self.move(np.r_[self.ee()[:2], top + 0.1], None, OPEN, max_steps=20)
+            if d.qpos[qa] * turn > abs(thresh):
+                return
 
     def supported(self) -> bool:
         return all(step[0] != "unsupported" for step in self.plan)
@@ -265,6 +311,8 @@ class ScriptedExpert:
         for step in self.plan:
             if step[0] == "pick_place":
                 yield from self.pick_place(step[1], step[2], step[3])
+            elif step[0] == "turn_on":
+                yield from self.turn_on(step[1])
             else:
                 self.failed_reason = f"unsupported goal {step[1:]}"
                 return

@@ -105,3 +105,11 @@ def test_merge_parts(tmp_path):
              for i in range(3)]
     out = merge_demo_files(parts, tmp_path / "g_demo.hdf5", ATTRS)
     assert [len(read_demo(out, i)["actions"]) for i in range(3)] == [4, 5, 6]
+
+
+def test_half_written_file_is_never_listed(tmp_path):
+    good = write_demo_file(tmp_path / "h_demo.hdf5", [fake_episode()], ATTRS)
+    (tmp_path / "i_demo.hdf5.partial").write_bytes(good.read_bytes()[:100])  # a run killed mid-write
+    assert demo_files(tmp_path) == [good] and list_demos(tmp_path) == [(good, 0)]
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        demo_files(tmp_path / "nope")

@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import json
 import math
 import os
 import random
@@ -299,8 +300,8 @@ def _set_rng_state(s: dict) -> None:
 # logging
 # ---------------------------------------------------------------------------------------------------
 class RunLog:
-    """Every named loss per step: rows in memory, streamed to `train_log.csv.partial` while training,
-    written atomically to `train_log.csv` with each checkpoint."""
+    """Every named loss per step: rows in memory, streamed as JSON lines to `train_log.csv.partial` while
+    training (for `tail -f`), written atomically to `train_log.csv` with each checkpoint."""
 
     def __init__(self, out_dir: Path, rows: list[dict] | None = None, enabled: bool = True):
         self.out_dir, self.rows, self.enabled = out_dir, list(rows or []), enabled
@@ -309,12 +310,12 @@ class RunLog:
             out_dir.mkdir(parents=True, exist_ok=True)
             self._f = open(self._partial, "w")
             for r in self.rows:
-                self._f.write(repr(r) + "\n")
+                self._f.write(json.dumps(r) + "\n")
 
     def add(self, row: dict) -> None:
         self.rows.append(row)
         if self.enabled:
-            self._f.write(repr(row) + "\n")
+            self._f.write(json.dumps(row) + "\n")
             self._f.flush()
 
     def columns(self) -> list[str]:
@@ -628,11 +629,12 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
 
         bar = tqdm(total=end, initial=start, desc=f"{cfg.name} {variant_name} {STAGE_NAMES[stage]}",
                    dynamic_ncols=True, file=sys.stderr)
-    step = start
+    done, snap = start, None
     try:
         model.train()
         for step in range(start, end):
             t0, c0 = time.perf_counter(), time.process_time()
+            snap = (sampler.state_dict(), _rng_state())  # what an interrupted update must give back
             idx = sampler.next(cfg.batch_size * d.world)[d.rank::d.world]
             batch = _to_device(collate([dataset[i] for i in idx]), d.device)
             if "input_ids" in batch:
@@ -661,6 +663,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                                   f"switched off for this variant); steps only log", stacklevel=2)
                     warned_nograd = True
             ema_d = ema.update(named, step) if ema is not None else None
+            done = step + 1
             vals = {k: float(v.detach()) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
             vals = _allreduce_mean(vals, d)
             row = {"step": step, "lr": lr, **{f"loss_{k}" if k != "total" else "loss": v for k, v in vals.items()}}
@@ -681,8 +684,12 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                 save(step + 1)
         save(end)
     except KeyboardInterrupt:  # keep what was done: a resumable checkpoint at the last finished update
-        if step > start:
-            save(step)
+        if done > start:
+            if snap is not None and done == step:  # interrupted mid-update: undo its draw from sampler and RNGs
+                sampler.load_state_dict(snap[0])
+                _set_rng_state(snap[1])
+            log.rows = [r for r in log.rows if r["step"] < done]
+            save(done)
         raise
     finally:
         if bar is not None:

@@ -87,6 +87,36 @@ def test_resume_is_bitwise_exact(ds, chain, tmp_path, stage):
         assert isinstance(model, OAWAM) and meta["stage"] == 2
 
 
+class _Interrupting:
+    """The dataset, raising KeyboardInterrupt (a user's Ctrl-C) at its `at`-th item."""
+
+    def __init__(self, ds, at):
+        self.ds, self.at, self.n = ds, at, 0
+        self.stats = ds.stats
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, i):
+        self.n += 1
+        if self.n == self.at:
+            raise KeyboardInterrupt
+        return self.ds[i]
+
+
+def test_ctrl_c_saves_a_checkpoint_that_resumes_exactly(ds, tmp_path):
+    cfg = get_config("debug", stage=1)
+    full = train(cfg, steps=4, out_dir=tmp_path / "full", dataset=ds, progress=False)
+    with pytest.raises(KeyboardInterrupt):  # in the middle of update 2 (0-based): updates 0, 1 are done
+        train(cfg, steps=4, out_dir=tmp_path / "cut", dataset=_Interrupting(ds, 2 * cfg.batch_size + 2),
+              progress=False)
+    assert ckpt.read_meta(tmp_path / "cut")["step"] == 2
+    cut = train(cfg, out_dir=tmp_path / "cut", resume=True, dataset=ds, progress=False)
+    a, b = ckpt.load_train_state(full)["model"], ckpt.load_train_state(cut)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert _log_without_time(full) == _log_without_time(cut)
+
+
 def test_resume_of_a_finished_run_does_nothing(ds, tmp_path):
     out = train(get_config("debug", stage=1), steps=2, out_dir=tmp_path / "r", dataset=ds, progress=False)
     before = _files(out)

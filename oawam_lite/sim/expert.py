@@ -172,9 +172,24 @@ class ScriptedExpert:
             err[2] += _wrap_half_pi(yaw - self.finger_axis_angle())
         return np.clip(self.p.kp_rot * err / ROT_SCALE, -1, 1)
 
-    def _action(self, target: np.ndarray, yaw: float | None, grip: float, vmax: float) -> np.ndarray:
+    def _action(self, target: np.ndarray, yaw, grip: float, vmax: float) -> np.ndarray:
+        """Delta action towards `target`; `yaw` is a finger-axis angle (hand down) or a (3, 3) hand rotation."""
         dpos = np.clip(self.p.kp_pos * (target - self.ee()) / POS_SCALE, -vmax, vmax)
-        return np.concatenate([dpos, self._rot_action(yaw), [grip]])
+        rot = self._rot_to(yaw) if isinstance(yaw, np.ndarray) else self._rot_action(yaw)
+        return np.concatenate([dpos, rot, [grip]])
+
+    def _rot_to(self, r_des: np.ndarray) -> np.ndarray:
+        """Rotation action turning the hand frame to `r_des` (world-frame axis-angle error)."""
+        import mujoco
+
+        r = r_des @ self.env.sim.data.xmat[self._hand].reshape(3, 3).T
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.ascontiguousarray(r).reshape(9))
+        if q[0] < 0:
+            q = -q
+        s = np.linalg.norm(q[1:])
+        err = q[1:] / s * 2 * np.arctan2(s, q[0]) if s > 1e-9 else np.zeros(3)
+        return np.clip(self.p.kp_rot * err / ROT_SCALE, -1, 1)
 
     # ------------------------------------------------------------ primitives (generators)
     def wait(self, n: int, grip: float) -> Iterator[np.ndarray]:
@@ -186,16 +201,20 @@ class ScriptedExpert:
         tol = tol or self.p.tol
         for _ in range(max_steps or self.p.max_wait):
             e = target - self.ee()
-            yaw_ok = yaw is None or abs(_wrap_half_pi(yaw - self.finger_axis_angle())) < 0.05
+            if isinstance(yaw, np.ndarray):
+                cur = self.env.sim.data.xmat[self._hand].reshape(3, 3)
+                yaw_ok = np.trace(yaw @ cur.T) > 1 + 2 * np.cos(0.08)
+            else:
+                yaw_ok = yaw is None or abs(_wrap_half_pi(yaw - self.finger_axis_angle())) < 0.05
             if np.linalg.norm(e) < tol and yaw_ok:
                 return
             yield self._action(target, yaw, grip, vmax or self.p.v_max)
 
-    def grip(self, value: float) -> Iterator[np.ndarray]:
+    def grip(self, value: float, orient=None) -> Iterator[np.ndarray]:
+        """Close (+1) or open (-1) in place; `orient` as in `_action` (None: hand down, yaw free)."""
         ee = self.ee()
         for _ in range(self.p.grip_steps):
-            a = self._action(ee, None, value, 0.3)
-            yield a
+            yield self._action(ee, orient, value, 0.3)
 
     # ------------------------------------------------------------ grasp planning
     def plan_grasp(self, name: str) -> tuple[np.ndarray, float, np.ndarray]:
@@ -251,13 +270,68 @@ class ScriptedExpert:
         plan = []
         for g in self.goal:
             pred = g[0].lower()
-            if pred in ("in", "on") and len(g) == 3:
+            if pred == "open" and len(g) == 2 and self._drawer(g[1]) is not None:
+                plan.append(("open_drawer", g[1]))
+            elif pred in ("in", "on") and len(g) == 3:
+                if pred == "in" and self._drawer(g[2]) is not None:
+                    plan.append(("open_drawer", g[2]))  # a drawer must be open before anything goes in
                 plan.append(("pick_place", g[1], g[2], pred))
             elif pred == "turnon" and len(g) == 2 and self._knob(g[1]) is not None:
                 plan.append(("turn_on", g[1]))
             else:
                 plan.append(("unsupported", *g))
         return plan
+
+    def _drawer(self, site: str):
+        """(slide joint id, opening direction (3,), open qpos threshold) of the drawer holding `site`, or None."""
+        m = self.env.sim.model._model
+        try:
+            b = m.site_bodyid[m.site(site).id]
+        except KeyError:
+            return None
+        if m.body_jntnum[b] != 1 or m.jnt_type[m.body_jntadr[b]] != 2:  # a body on one slide joint
+            return None
+        j = m.body_jntadr[b]
+        axis = self.env.sim.data.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
+        raw = self.env.raw
+        owner = next((o for o in list(raw.fixtures_dict) + list(raw.objects_dict) if site.startswith(o)), None)
+        obj = raw.fixtures_dict.get(owner) or raw.objects_dict.get(owner)
+        opens = getattr(obj, "object_properties", {}).get("articulation", {}).get("default_open_ranges", [-0.16, -0.14])
+        sign = -1.0 if max(opens) <= 0 else 1.0  # LIBERO's cabinets open towards negative qpos
+        return int(j), sign * axis, float(max(opens) if sign < 0 else min(opens))
+
+    def _is_open(self, j: int, thresh: float, margin: float = 0.0) -> bool:
+        q = self.env.sim.data.qpos[self.env.sim.model._model.jnt_qposadr[j]]
+        return bool(q < thresh - margin) if thresh < 0 else bool(q > thresh + margin)
+
+    def open_drawer(self, site: str) -> Iterator[np.ndarray]:
+        """Grasp the drawer's front-most part (its handle) with the hand horizontal, pull along the slide."""
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        j, opendir, thresh = self._drawer(site)
+        if self._is_open(j, thresh):
+            return
+        b = m.jnt_bodyid[j]
+        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0]
+        front = max(geoms, key=lambda g: float(np.dot(d.geom_xpos[g], opendir)))
+        c = _geom_points(m, d, front).mean(0)
+        # hand pointing into the drawer front, fingers vertical: they close on the horizontal handle bar
+        z_des = -opendir / np.linalg.norm(opendir)
+        y_des = np.array([0.0, 0.0, 1.0])
+        r_des = np.stack([np.cross(y_des, z_des), y_des, z_des], axis=1)
+        out = c + opendir * 0.10
+        yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], c[2] + 0.05)], None, OPEN, max_steps=20)
+        yield from self.move(np.r_[out[:2], c[2] + 0.05], r_des, OPEN, max_steps=60)
+        yield from self.move(out, r_des, OPEN, max_steps=40)
+        yield from self.move(c - opendir * 0.01, r_des, OPEN, vmax=0.4, max_steps=60)
+        yield from self.grip(CLOSE, r_des)
+        start = self.ee()
+        for k in range(1, 60):  # pull: the goal slides out along the axis, 5 mm per step
+            yield self._action(start + opendir * min(0.005 * k, 0.2), r_des, CLOSE, 0.5)
+            if self._is_open(j, thresh, 0.01):
+                break
+        yield from self.grip(OPEN, r_des)
+        yield from self.move(self.ee() + opendir * 0.06, r_des, OPEN, max_steps=20)
+        yield from self.move(self.ee() + np.r_[0, 0, 0.1], r_des, OPEN, max_steps=20)
 
     def _knob(self, name: str):
         """(hinge joint id, on threshold) of fixture `name`'s turn-on knob (a vertical hinge), or None."""
@@ -311,6 +385,8 @@ class ScriptedExpert:
         for step in self.plan:
             if step[0] == "pick_place":
                 yield from self.pick_place(step[1], step[2], step[3])
+            elif step[0] == "open_drawer":
+                yield from self.open_drawer(step[1])
             elif step[0] == "turn_on":
                 yield from self.turn_on(step[1])
             else:

@@ -310,7 +310,7 @@ def _train_vq(cfg, out, frames, episodes, steps, batch, lr, log_every) -> dict:
         is_val = np.zeros(len(images), dtype=bool)
         is_val[rng.choice(len(images), max(1, len(images) // 10), replace=False)] = True
     train_x, val_x = images[~is_val], images[is_val]
-    steps = steps if steps is not None else {"debug": 150, "lite": 1500}.get(cfg.name, 3000)
+    steps = steps if steps is not None else {"debug": 150, "lite": 400}.get(cfg.name, 3000)
     model = LiteVQ(cfg)
     # start the codebook at encoder outputs so that codes begin in use
     with torch.no_grad():

@@ -559,10 +559,9 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         return out_dir
     run_means: dict[str, float] = {}
     warned_nograd = False
+    groups = [g for g in STAGE_GROUPS[stage] if getattr(_unwrap(model), g, None) is not None]
     meta_common = dict(preset=cfg.name, variant=variant_name, stage=stage, total_steps=total, data_stats=stats,
-                       config=dataclasses.asdict(cfg), trainable_groups=[g for g in STAGE_GROUPS[stage]
-                                                                         if hasattr(_unwrap(model), g)]
-                       + (["lora"] if stage == 2 else []),
+                       config=dataclasses.asdict(cfg), trainable_groups=groups + (["lora"] if stage == 2 else []),
                        trainable_params=sum(p.numel() for _, p in named),
                        lora=dict(r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
                                  targets=list(LORA_TARGETS), merged_into_weights=True) if stage == 2 else None,

@@ -270,10 +270,12 @@ def _load_dataset(cfg: Config):
     return SampleDataset(cfg, "train")
 
 
-def _collate_fn():
+def _collate_fn(cfg: Config) -> Callable[[list[dict]], dict]:
+    """`dataset.collate` with the run's config: the sequence layout follows the variant (the holistic
+    baseline has no slot block) whichever config the dataset was opened with."""
     from .dataset import collate
 
-    return collate
+    return lambda samples: collate(samples, cfg)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -487,7 +489,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     # ---- data ---------------------------------------------------------------------------------
     if dataset is None:
         dataset = _load_dataset(cfg)
-    collate = collate or _collate_fn()
+    collate = collate or _collate_fn(cfg)
     if len(dataset) == 0:
         raise TrainError(f"the training dataset is empty (0 samples) for preset '{cfg.name}': "
                          f"write demos and build the cache first (oawam demos / oawam cache)")
@@ -514,6 +516,24 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         add_lora(model, cfg)
     set_trainable(model, stage)
     model.to(d.device)
+
+    from .losses import loss_weights, mask_width
+
+    active = any(v > 0 for s in sorted({0, total // 2, total - 1}) for v in loss_weights(cfg, s, total).values())
+    if not resume and (not active or not any(p.requires_grad for p in model.parameters())):
+        # e.g. no-world or holistic in Stage I, whose only loss (L_world) is off / who have no slot path
+        msg = (f"variant {variant_name} has no loss term weighted in (or nothing to train) for stage {stage}: "
+               f"the checkpoint holds the starting (--init) weights unchanged")
+        warnings.warn(msg, stacklevel=2)
+        if d.main:
+            RunLog(out_dir, [], enabled=False).write()
+            ckpt.save(out_dir, policy_state_dict(model), dict(
+                preset=cfg.name, variant=variant_name, stage=stage, step=total, total_steps=total, complete=True,
+                skipped=msg, data_stats=stats, config=dataclasses.asdict(cfg), trainable_params=0,
+                init=None if init_meta is None else dict(path=str(init), variant=init_meta["variant"],
+                                                         stage=init_meta["stage"], step=init_meta["step"]),
+                git=ckpt.git_commit()), half=half)
+        return out_dir
 
     state = None
     if resume:
@@ -547,8 +567,6 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         np.random.seed((cfg.seed + stage + 7919 * d.rank) % 2**32)
         random.seed(cfg.seed + stage + 7919 * d.rank)
     log = RunLog(out_dir, log_rows, enabled=d.main)
-
-    from .losses import loss_weights, mask_width
 
     n_tokens = None
     t_run = time.perf_counter()
@@ -609,18 +627,6 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                     tokens_per_step=n_tokens)
         log.write()
         ckpt.save(out_dir, policy, meta, train_state=train_state, half=half)
-
-    active = any(v > 0 for s in sorted({0, total // 2, total - 1}) for v in loss_weights(cfg, s, total).values())
-    if not active and start == 0:  # e.g. no-world or holistic in Stage I, whose only loss (L_world) is off
-        msg = (f"variant {variant_name} has no loss term weighted in for stage {stage}: nothing to train; the "
-               f"checkpoint holds the starting (--init) weights unchanged")
-        warnings.warn(msg, stacklevel=2)
-        meta_common["skipped"] = msg
-        try:
-            save(total)
-        finally:
-            log.close()
-        return out_dir
 
     bar = None
     if progress and d.main:

@@ -254,7 +254,7 @@ def test_bad_input_gives_clear_errors_and_leaves_checkpoints_untouched(ds, chain
 @pytest.mark.filterwarnings("ignore:--init checkpoint is variant")
 def test_stage_without_any_loss_is_skipped_with_the_init_weights(ds, chain, tmp_path):
     """no-world in Stage I: its only loss (L_world) is off, so there is nothing to train."""
-    with pytest.warns(UserWarning, match="no loss term weighted in for stage 1"):
+    with pytest.warns(UserWarning, match="no loss term weighted in .* for stage 1"):
         out = train(get_config("debug", stage=1), "no-world", steps=5, out_dir=tmp_path / "nw", init=chain[0],
                     dataset=ds, half=False, progress=False)
     meta = ckpt.read_meta(out)
@@ -262,6 +262,18 @@ def test_stage_without_any_loss_is_skipped_with_the_init_weights(ds, chain, tmp_
     a, _ = ckpt.load_weights(out)
     b, _ = ckpt.load_weights(chain[0])
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.filterwarnings("ignore:--init checkpoint is stage")
+def test_holistic_chain_trains_on_a_dataset_opened_with_slots(ds, tmp_path):
+    """The batch layout follows the run's variant (no slot block for holistic), not the dataset's config."""
+    s0 = train(get_config("debug", stage=0), "holistic", steps=1, out_dir=tmp_path / "h0", dataset=ds, progress=False)
+    s2 = train(get_config("debug", stage=2), "holistic", steps=1, out_dir=tmp_path / "h2", init=s0, dataset=ds,
+               progress=False)
+    assert ckpt.read_meta(s0)["trainable_groups"] == ["trunk", "lm_head"]
+    assert ckpt.read_meta(s2)["trainable_groups"] == ["action_head", "lora"]
+    model, meta = ckpt.load_model(s2)
+    assert model.slots is None and meta["variant"] == "holistic"
 
 
 def test_cli_reports_bad_step_count(capsys):

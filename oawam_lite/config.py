@@ -204,7 +204,10 @@ PRESETS: dict[str, Config] = {
         flow_width=64, flow_blocks=2, tau_dim=32, n_roles=4, role_dim_attn=32, steps=(4, 4, 4),
         batch_size=4, lora_r=4, lora_alpha=8, demos_per_task=2, tasks_per_suite=1, demo_max_steps=300,
     ),
-    "lite": Config(name="lite"),
+    # lite: the SE(3) bias is off (it is optional in the paper; here it doubles a training step: measured
+    # 2.85 vs 1.29 s per Stage-0 step), and few steps, so that the 16 stage runs of the shipped variants
+    # train on this 2-core machine in about half an hour (scripts/train_all.sh; docs/training.md).
+    "lite": Config(name="lite", se3_bias=False, steps=(100, 50, 120)),
     "paper": Config(
         name="paper", hidden=4096, n_layers=32, n_heads=32, ffn=11008, vocab_size=65536,
         max_positions=4096, addr_dim=32, n_max=16, feat_dim=1024, feat_proj_dim=256, label_dim=256,

@@ -56,6 +56,21 @@ def execute_notebooks(out: Path, preset: str, timeout: int = 1800) -> list[tuple
     return done
 
 
+def run_evaluation(preset: str, results: Path, workers: int = 2) -> None:
+    """Closed-loop runs of the shipped checkpoints (scripts/eval_lite.sh) and the latency bench into `results`."""
+    from .paths import shipped_checkpoints_dir
+
+    results.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
+               PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "egl"), LP_NUM_THREADS="1")
+    t0 = time.time()
+    subprocess.run(["bash", str(REPO / "scripts" / "eval_lite.sh"), str(shipped_checkpoints_dir()), str(results),
+                    str(workers)], check=True, env=env)
+    print(f"[report] evaluation runs: {time.time() - t0:.0f} s")
+    subprocess.run([sys.executable, str(REPO / "bench" / "bench_latency.py"), "--preset", preset,
+                    "--out", str(results / f"latency_{preset}.csv")], check=True, env=env)
+
+
 def _from_scratch(preset: str) -> None:
     script = REPO / "scripts" / "rebuild_all.sh"
     print(f"[report] rebuilding everything with {script} (demos, tokenizer, cache, training, evaluation)")
@@ -69,14 +84,24 @@ def main_job(preset: str = "lite", from_scratch: bool = False, notebooks_preset:
     out.mkdir(parents=True, exist_ok=True)
     if from_scratch:
         _from_scratch(preset)
+    results = out / "results"  # the rows of *this* run; the tables below read only these
+    if os.environ.get("OAWAM_REPORT_SKIP_EVAL") and any(results.glob("*.csv")):
+        print(f"[report] OAWAM_REPORT_SKIP_EVAL set: re-rendering from the saved runs in {results}")
+    else:
+        if results.exists():
+            for f in results.glob("*.csv"):
+                f.unlink()
+        run_evaluation(preset, results)
     index = [f"# oawam_lite report ({preset} preset)", "",
-             "Every kit number here comes from a run the kit did (named result files under `data/results/`);"
-             " the paper's numbers are shown beside them and labelled as the paper's.", ""]
+             "Every kit number here comes from the closed-loop runs this report just did from the shipped "
+             "checkpoints (`data/checkpoints/`); their rows are in [`results/`](results/). The paper's numbers "
+             "are shown beside them and labelled as the paper's. Episode counts and 95% intervals are in each "
+             "table; the plan is `scripts/eval_lite.sh` (docs/evaluation.md).", ""]
     sections = []
     try:
         from .tables import write_tables  # the kit's measured tables (evaluation issue)
 
-        sections += write_tables(results=REPO / "data" / "results", out_dir=out)
+        sections += write_tables(results=results, out_dir=out)
     except ImportError:
         index += ["_Measured tables: not available yet (the evaluation module has not landed)._", ""]
     for title, rel in sections:

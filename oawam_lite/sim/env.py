@@ -20,7 +20,8 @@ images are flipped vertically here.
 Facts this module relies on (each checked here, design.md §4):
 - `hard_reset=False`: a reset re-samples the initial distribution inside the same
   MuJoCo model, so the render context and any model-parameter perturbation survive.
-- LIBERO's placement samplers draw from numpy's global RNG: `reset(seed=s)` seeds it.
+- LIBERO's placement samplers draw from numpy's global RNG: `reset(seed=s)` seeds it, and the
+  build is seeded too (`build_seed`), so a sampled episode depends only on (task, seed).
 - Instance id k+1 is the k-th key of `model.instances_to_ids` (0 = background).
 - Only one render env per process works (robosuite does not switch GL contexts):
   `close()` one before building another.
@@ -142,11 +143,14 @@ class LiberoEnv:
         fast_render: override `cfg.fast_render`.
         camera_size: override `cfg.camera_size`.
         bddl_file: build from this BDDL file instead of the task's (the layout perturbation uses it).
+        build_seed: numpy's global RNG is seeded with it (default `cfg.seed`) before LIBERO builds the
+            env: construction samples a layout whose traces survive later resets, so without it a
+            sampled `reset(seed=s)` would depend on the RNG state of the process.
     """
 
     def __init__(self, suite: str, task: int | str, cfg: Config, cameras: bool = True,
                  fast_render: bool | None = None, camera_size: int | None = None,
-                 bddl_file: str | Path | None = None) -> None:
+                 bddl_file: str | Path | None = None, build_seed: int | None = None) -> None:
         self.suite = suite
         self.task_id, self.task_name = resolve_task(suite, task)
         self.cfg = cfg
@@ -161,6 +165,7 @@ class LiberoEnv:
         self.perturbations: dict[str, tuple[int, int]] = {}  # axis -> (level, seed) applied
         # Maps a fixed init state of the task's own model onto a rebuilt one (layout perturbation).
         self.state_adapter: Callable[[np.ndarray], np.ndarray] | None = None
+        self.build_seed = cfg.seed if build_seed is None else int(build_seed)
         self._env = None
         self._build()
 
@@ -181,6 +186,7 @@ class LiberoEnv:
         from libero.libero.envs.env_wrapper import ControlEnv
 
         kw = self.env_kwargs()
+        np.random.seed(self.build_seed)
         if self.cameras:
             from libero.libero.envs import OffScreenRenderEnv
 
@@ -228,6 +234,14 @@ class LiberoEnv:
         if seed is not None:
             np.random.seed(int(seed) % (2**32))
         self._env.reset()  # LIBERO retries RandomizationError itself
+        if seed is not None and init_state is None:
+            # LIBERO places objects on fixture sites using the sites' poses *before* the fixtures are moved
+            # to this reset's sample, i.e. the previous episode's: a second reset with the same seed makes
+            # the layout a function of the seed alone.
+            np.random.seed(int(seed) % (2**32))
+            self._env.reset()
+        for robot in self.raw.robots:  # robosuite never resets the gripper's incremental command
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
         if init_state is not None:
             if isinstance(init_state, (int, np.integer)):
                 states = fixed_init_states(self.suite, self.task_id)

@@ -132,3 +132,21 @@ def test_debug_demos_layout_and_resume_after_interrupt(tmp_path, monkeypatch):
     assert np.isin(d["seg_names"].index("alphabet_soup_1"), d["agentview_seg"][0])
     # a second run finds everything done and records nothing
     assert demos.generate_suite(cfg, "libero_object", per_task=2, out_dir=tmp_path) == paths and len(written) == 2
+
+
+@pytest.mark.sim
+def test_sampled_reset_depends_on_the_seed_alone():
+    """LIBERO places the bowl on the cabinet's site before moving the cabinet: without the kit's second
+    seeded reset the bowl's start depended on the previous episode."""
+    from oawam_lite.sim.env import LiberoEnv
+
+    env = LiberoEnv("libero_spatial", 9, get_config("debug"), cameras=False)
+    try:
+        s5 = env.reset(seed=5)
+        env.reset(seed=9)
+        env.step(np.array([0.5, 0, 0, 0, 0, 0, 1.0]))
+        again = env.reset(seed=5)
+        for name, pose in s5["object_poses"].items():
+            np.testing.assert_allclose(again["object_poses"][name], pose, atol=1e-9, err_msg=name)
+    finally:
+        env.close()

@@ -512,9 +512,20 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
                       f"{(time.time() - t0) / max(n_seeds, 1):.1f} s/ep", flush=True)
             finally:
                 env.close()
+            _save(pd.DataFrame(rows), out_csv)  # after every task, so an interrupted run keeps what it measured
     df = pd.DataFrame(rows)
-    if out_csv is not None:
-        out_csv = Path(out_csv)
-        out_csv.parent.mkdir(parents=True, exist_ok=True)
-        df.to_csv(out_csv, index=False)
+    _save(df, out_csv)
     return df
+
+
+def _save(df, out_csv: Path | None) -> None:
+    """Write the table atomically (temporary name, then rename)."""
+    import os
+
+    if out_csv is None:
+        return
+    out_csv = Path(out_csv)
+    out_csv.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_csv.with_name(out_csv.name + ".partial")
+    df.to_csv(tmp, index=False)
+    os.replace(tmp, out_csv)

@@ -10,7 +10,7 @@ test: setup
 
 ## The main job on the lite config: tables, plots and executed notebooks into reports/lite/.
 report: setup
-	@MUJOCO_GL=egl PYOPENGL_PLATFORM=egl .venv/bin/oawam report --preset lite
+	@MUJOCO_GL=egl PYOPENGL_PLATFORM=egl OAWAM_REPORT_NB_PRESET=$${OAWAM_REPORT_NB_PRESET:-debug} .venv/bin/oawam report --preset lite
 
 ## Rebuild everything from scratch (demos, tokenizer, training, evaluation), then the report.
 report-from-scratch: setup

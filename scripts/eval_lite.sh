@@ -3,16 +3,19 @@
 # writing result CSVs under data/results/ (then `oawam tables` renders them). Sized for < 20 min on a 2-core CPU
 # (about 75 rollouts of <= 280 steps at ~25 s each over 2 worker processes, plus short swap / diagnostics runs).
 #
-# Episode counts (libero_object, fixed init states 0.., seed 0; LIBERO's 280-step limit):
-#   V0        in-distribution: tasks 0-9 x 1 episode (10); camera levels 1,3,5 x tasks 0-1 (6);
-#             robot, layout, light, background, language, noise at level 3 x tasks 0-1 (12);
-#             swap binding: tasks 0-3 x 1 episode, 48 steps; diagnostics: tasks 0-1 x 2 episodes, 48 steps
-#   V1        in-distribution tasks 0-4 (5); camera 1,3,5 x tasks 0-1 (6); robot 3 x tasks 0-1 (2); swap 4
-#   V2, V3    in-distribution tasks 0-4 (5); camera 3 x tasks 0-1 (2); swap 4
-#   holistic  in-distribution tasks 0-4 (5); camera, robot, layout 3 x tasks 0-1 (6); swap 4 (instruction swap)
-#   no-world  in-distribution tasks 0-4 (5); camera 3 x tasks 0-1 (2)
-#   no-compose layout 3 x tasks 0-1 (2); diagnostics tasks 0-1 x 2 episodes
-#   mean-pool swap 4
+# Episode counts (libero_object, fixed init states 0.., seed 0; LIBERO's 280-step limit). Sized from a
+# measured ~40-75 s per failed 280-step episode on this shared 2-core machine (software EGL rendering):
+#   V0         in-distribution tasks 0-4 x 1 (5); camera levels 1,3,5 on task 0 (3); robot, layout, light,
+#              background, language, noise at level 3 on task 0 (6); swap binding tasks 0-1 (48 steps);
+#              diagnostics task 0 (48 steps)
+#   V1         in-distribution tasks 0-4 (5); camera 1,3,5 on task 0 (3); swap tasks 0-1
+#   V2, V3     in-distribution tasks 0-2 (3); camera 3 on task 0 (1); swap tasks 0-1
+#   holistic   in-distribution tasks 0-2 (3); camera 3 on task 0 (1); swap tasks 0-1 (instruction swap)
+#   no-world   in-distribution tasks 0-2 (3)
+#   no-compose in-distribution tasks 0-2 (3); layout 3 on task 0 (1); diagnostics task 0
+#   mean-pool  swap tasks 0-1
+# 41 closed-loop episodes + 12 swap pairs + 2 diagnostics episodes. These counts are far too small for
+# conclusions: the tables print them with 95% intervals; `oawam eval` with more --episodes/--tasks adds rows.
 # A checkpoint that is not shipped is skipped with a message (its table rows then say "not run").
 # Usage: bash scripts/eval_lite.sh [checkpoint_dir=data/checkpoints] [results_dir=data/results] [workers=2]
 set -uo pipefail
@@ -52,17 +55,15 @@ diag() {  # diag VARIANT TASKS EPISODES
 workers=$W, out_csv='$RES/diagnostics.csv')" || echo "[eval_lite] diagnostics $1 failed"
 }
 
-ev V0 none - 0,1,2,3,4,5,6,7,8,9 1
-ev V0 camera 1,3,5 0,1 1
-for ax in robot layout light background language noise; do ev V0 $ax 3 0,1 1; done
-swap V0 0,1,2,3 1
-diag V0 0,1 2
-ev V1 none - 0,1,2,3,4 1; ev V1 camera 1,3,5 0,1 1; ev V1 robot 3 0,1 1; swap V1 0,1,2,3 1
-for v in V2 V3; do ev $v none - 0,1,2,3,4 1; ev $v camera 3 0,1 1; swap $v 0,1,2,3 1; done
-ev holistic none - 0,1,2,3,4 1
-for ax in camera robot layout; do ev holistic $ax 3 0,1 1; done
-swap holistic 0,1,2,3 1
-ev no-world none - 0,1,2,3,4 1; ev no-world camera 3 0,1 1
-ev no-compose layout 3 0,1 1; diag no-compose 0,1 2
-swap mean-pool 0,1,2,3 1
+ev V0 none - 0,1,2,3,4 1
+ev V0 camera 1,3,5 0 1
+for ax in robot layout light background language noise; do ev V0 $ax 3 0 1; done
+swap V0 0,1 1
+diag V0 0 1
+ev V1 none - 0,1,2,3,4 1; ev V1 camera 1,3,5 0 1; swap V1 0,1 1
+for v in V2 V3; do ev $v none - 0,1,2 1; ev $v camera 3 0 1; swap $v 0,1 1; done
+ev holistic none - 0,1,2 1; ev holistic camera 3 0 1; swap holistic 0,1 1
+ev no-world none - 0,1,2 1
+ev no-compose none - 0,1,2 1; ev no-compose layout 3 0 1; diag no-compose 0 1
+swap mean-pool 0,1 1
 echo "[eval_lite] done in $(( $(date +%s) - t0 )) s; results in $RES"

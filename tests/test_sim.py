@@ -80,6 +80,7 @@ def test_100_resets_grow_memory_less_than_100mb():
         for s in range(100):
             env.reset(seed=s)
         grown = rss_mb() - before
+        print(f"100 resets: RSS grew by {grown:.1f} MB")
         assert grown < 100, f"100 resets grew RSS by {grown:.0f} MB"
     finally:
         env.close()

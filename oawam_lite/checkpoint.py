@@ -105,15 +105,18 @@ def jsonable(x: Any) -> Any:
     return x
 
 
-def resolve(path: Path | str) -> Path:
-    """A checkpoint folder, or any file inside it -> the folder; clear error if it is not there."""
+def resolve(path: Path | str, need_weights: bool = True) -> Path:
+    """A checkpoint folder, or any file inside it -> the folder; clear error if it is not there.
+
+    need_weights=False accepts a folder with meta.json only (the shipped earlier stages keep meta and log).
+    """
     p = Path(path)
     if p.is_file():
         p = p.parent
     if not p.is_dir():
         raise FileNotFoundError(f"checkpoint '{path}' does not exist")
-    if not (p / META).is_file() or not (p / WEIGHTS).is_file():
-        missing = [n for n in (WEIGHTS, META) if not (p / n).is_file()]
+    missing = [n for n in ((WEIGHTS, META) if need_weights else (META,)) if not (p / n).is_file()]
+    if missing:
         raise FileNotFoundError(f"checkpoint folder '{p}' is incomplete: missing {missing}")
     return p
 
@@ -160,7 +163,7 @@ def save(out_dir: Path | str, state_dict: dict[str, torch.Tensor], meta: dict, t
 # ---------------------------------------------------------------------------------------------------
 def read_meta(path: Path | str) -> dict:
     """meta.json of a checkpoint; a corrupted JSON raises CheckpointError naming the file."""
-    p = resolve(path) / META
+    p = resolve(path, need_weights=False) / META
     try:
         meta = json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:

@@ -232,7 +232,7 @@ def _missing(what: str, results: Path, how: str) -> str:
 
 def _sources(names: Sequence[str], df: pd.DataFrame) -> str:
     ck = sorted(set(df["checkpoint"].astype(str))) if "checkpoint" in df and len(df) else []
-    return (f"Source: {len(df)} rows of `{'`, `'.join(names)}` (under data/results/)"
+    return (f"Source: {len(df)} rows of `{'`, `'.join(names)}` (in the result folder these tables were rendered from)"
             + (f"; checkpoints: {', '.join(f'`{c}`' for c in ck)}." if ck else "."))
 
 

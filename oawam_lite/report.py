@@ -96,7 +96,10 @@ def main_job(preset: str = "lite", from_scratch: bool = False, notebooks_preset:
              "Every kit number here comes from the closed-loop runs this report just did from the shipped "
              "checkpoints (`data/checkpoints/`); their rows are in [`results/`](results/). The paper's numbers "
              "are shown beside them and labelled as the paper's. Episode counts and 95% intervals are in each "
-             "table; the plan is `scripts/eval_lite.sh` (docs/evaluation.md).", ""]
+             "table; the plan is `scripts/eval_lite.sh` (docs/evaluation.md).", "",
+             "The shipped lite checkpoints are trained for a few hundred updates on 50 scripted demos of one suite, "
+             "so they are not expected to solve tasks, and episode counts are small: read each table's 'pattern' "
+             "lines, which say plainly where the lite numbers do not show the paper's pattern.", ""]
     sections = []
     try:
         from .tables import write_tables  # the kit's measured tables (evaluation issue)

@@ -110,8 +110,11 @@ def main_job(preset: str = "lite", from_scratch: bool = False, notebooks_preset:
     for title, rel in sections:
         index.append(f"- [{title}]({rel})")
     index.append(f"- [The paper's tables]({_write_paper_tables(out).name})")
-    nbs = execute_notebooks(out / "notebooks", notebooks_preset or os.environ.get("OAWAM_REPORT_NB_PRESET", preset))
-    index += ["", "## Executed notebooks", "", "| notebook | status | seconds |", "|---|---|---|"]
+    nb_preset = notebooks_preset or os.environ.get("OAWAM_REPORT_NB_PRESET", preset)
+    nbs = execute_notebooks(out / "notebooks", nb_preset)
+    index += ["", "## Executed notebooks", "", f"Executed with `OAWAM_PRESET={nb_preset}` (`make report` runs them in "
+              "the reduced mode CI uses, so the report stays under 30 minutes; the tables above are the lite runs).",
+              "", "| notebook | status | seconds |", "|---|---|---|"]
     index += [f"| [{n}](notebooks/{n}) | {s} | {t:.0f} |" for n, s, t in nbs]
     index += ["", f"Report written in {time.time() - t0:.0f} s by `oawam report --preset {preset}`."]
     (out / "README.md").write_text("\n".join(index) + "\n")

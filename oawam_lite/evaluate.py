@@ -85,17 +85,10 @@ def append_rows(path: Path | str, rows: Sequence[dict], columns: Sequence[str]) 
         if missing:
             raise ValueError(f"row for '{path}' lacks the column(s) {missing}: {r}")
         w.writerow({c: r[c] for c in columns})
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", newline="") as f:
-            f.write(old + buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    from .checkpoint import atomic_write  # temp file in the same folder, fsync, rename
+
+    text = old + buf.getvalue()
+    return atomic_write(path, lambda tmp: tmp.write_text(text, newline=""))
 
 
 # ---- seeds ---------------------------------------------------------------------------------------------------

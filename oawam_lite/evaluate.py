@@ -406,6 +406,24 @@ def _check_axis(axis: str, levels: list[int] | None) -> list[int]:
 
 
 # ---- the public entry points -------------------------------------------------------------------------------------
+def _check_run(meta: dict, suite: str, episodes: int, tasks) -> list[int]:
+    """Validate a run's suite and episode count; its task ids (default: the preset's first k tasks)."""
+    from .config import SUITES, get_config
+    from .sim.env import task_names
+
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite '{suite}'; valid: {list(SUITES)}")
+    if episodes <= 0:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    cfg = get_config(meta["preset"])
+    n_tasks = len(task_names(suite))
+    tasks = list(range(min(cfg.tasks_per_suite, n_tasks))) if tasks is None else list(tasks)
+    bad = [t for t in tasks if not 0 <= t < n_tasks]
+    if bad:
+        raise ValueError(f"tasks {bad} out of range for {suite}: valid 0..{n_tasks - 1}")
+    return tasks
+
+
 def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: list[int] | None = None,
              episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
              out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
@@ -421,24 +439,15 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     import pandas as pd
 
     from .checkpoint import read_meta, resolve
-    from .config import SUITE_MAX_STEPS, SUITES, get_config
+    from .config import SUITE_MAX_STEPS
 
     folder = resolve(checkpoint)
     meta = read_meta(folder)
-    if suite not in SUITES:
-        raise ValueError(f"unknown suite '{suite}'; valid: {list(SUITES)}")
-    if episodes <= 0:
-        raise ValueError(f"episodes must be positive, got {episodes}")
     seeds = list(seeds) or [0]
     levels = _check_axis(axis, list(levels) if levels is not None else None)
-    cfg = get_config(meta["preset"])
-    from .sim.env import fixed_init_states, task_names
+    from .sim.env import fixed_init_states
 
-    n_tasks = len(task_names(suite))
-    tasks = list(range(min(cfg.tasks_per_suite, n_tasks))) if tasks is None else list(tasks)
-    bad = [t for t in tasks if not 0 <= t < n_tasks]
-    if bad:
-        raise ValueError(f"tasks {bad} out of range for {suite}: valid 0..{n_tasks - 1}")
+    tasks = _check_run(meta, suite, episodes, tasks)
     limit = int(max_steps or SUITE_MAX_STEPS[suite])
     name = _checkpoint_name(folder)
     jobs = []
@@ -633,21 +642,11 @@ def _cells(checkpoint, suite, episodes, seeds, tasks, workers, fn, extra: dict, 
     import pandas as pd
 
     from .checkpoint import read_meta, resolve
-    from .config import SUITES, get_config
-    from .sim.env import fixed_init_states, task_names
+    from .sim.env import fixed_init_states
 
     folder = resolve(checkpoint)
     meta = read_meta(folder)
-    if suite not in SUITES:
-        raise ValueError(f"unknown suite '{suite}'; valid: {list(SUITES)}")
-    if episodes <= 0:
-        raise ValueError(f"episodes must be positive, got {episodes}")
-    cfg = get_config(meta["preset"])
-    n_tasks = len(task_names(suite))
-    tasks = list(range(min(cfg.tasks_per_suite, n_tasks))) if tasks is None else list(tasks)
-    bad = [t for t in tasks if not 0 <= t < n_tasks]
-    if bad:
-        raise ValueError(f"tasks {bad} out of range for {suite}: valid 0..{n_tasks - 1}")
+    tasks = _check_run(meta, suite, episodes, tasks)
     jobs = [dict(extra, fn=fn, checkpoint=str(folder), checkpoint_name=_checkpoint_name(folder), suite=suite, task=t,
                  level=lv, axis=extra.get("axis", "none"), n_init=len(fixed_init_states(suite, t)), seed=s,
                  episodes=[(s, e) for e in range(episodes)])

@@ -64,7 +64,7 @@ STAGE_GROUPS: dict[int, tuple[str, ...]] = {
 STAGE_NAMES = {0: "Stage 0 (trunk pretraining)", 1: "Stage I (slot-adapter alignment)",
                2: "Stage II (LoRA finetuning)"}
 # The seven trunk projections LoRA adapts (names as in transformers' Chameleon).
-LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+from .params import LORA_TARGETS  # noqa: E402  (one list of the seven projections, shared with the accounting)
 
 
 class TrainError(ValueError):
@@ -104,11 +104,9 @@ def _unwrap(model: nn.Module) -> nn.Module:
 
 def add_lora(model: nn.Module, cfg: Config) -> nn.Module:
     """Inject peft LoRA adapters (r, alpha, dropout from cfg) into the trunk's seven projections."""
-    from peft import LoraConfig, inject_adapter_in_model
+    from .params import add_lora as inject
 
-    lcfg = LoraConfig(r=cfg.lora_r, lora_alpha=cfg.lora_alpha, lora_dropout=cfg.lora_dropout,
-                      target_modules=list(LORA_TARGETS), bias="none")
-    inject_adapter_in_model(lcfg, model.trunk)
+    inject(model, cfg)
     if not any("lora_" in n for n, _ in model.named_parameters()):
         raise RuntimeError(f"LoRA found none of {LORA_TARGETS} in model.trunk")
     return model

@@ -199,6 +199,11 @@ def check_preset(meta: dict, cfg, where: str = "") -> None:
                               f"is preset '{cfg.name}': build the model with get_config('{meta['preset']}')")
 
 
+# Weights a checkpoint written before they existed may lack; they start at their init (zeros), which is
+# what those checkpoints computed: `act_query` (the trainable [ACT_Q] query added to its embedding row).
+OPTIONAL_KEYS: tuple[str, ...] = ("act_query",)
+
+
 def check_shapes(state_dict: dict[str, torch.Tensor], model: torch.nn.Module, where: str = "",
                  allow_missing: tuple[str, ...] = ()) -> None:
     """Refuse weights whose keys or shapes differ from `model`'s, naming the first few that differ.
@@ -210,6 +215,7 @@ def check_shapes(state_dict: dict[str, torch.Tensor], model: torch.nn.Module, wh
     bad = [f"{k}: checkpoint {list(v.shape)} vs model {list(own[k].shape)}"
            for k, v in state_dict.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
     unexpected = [k for k in state_dict if k not in own]
+    allow_missing = tuple(allow_missing) + OPTIONAL_KEYS
     missing = [k for k in own if k not in state_dict and not any(s in k for s in allow_missing)]
     if bad or unexpected or missing:
         parts = []

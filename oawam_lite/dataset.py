@@ -178,8 +178,10 @@ def perceive_episode(perception, obs: list[dict], suite: str | None = None, task
     first = perception.reset(obs[0], suite, task_id, instruction=instruction, bddl=bddl)
     parts = [perception.frames(obs[i:i + chunk]) for i in range(0, len(obs), chunk)]
     fr = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-    return {"raw": fr["raw"].numpy().astype(np.float16), "pose": fr["pose"].numpy().astype(np.float32),
-            "feat": fr["feat"].numpy().astype(np.float16), "visible": fr["visible"].numpy(),
+    # float32, as the policy's online path computes them: an fp16 cache would train on rounded slot vectors
+    # (positions off by up to ~0.5 mm) that the live policy never sees (tests/test_policy.py, skew test)
+    return {"raw": fr["raw"].numpy().astype(np.float32), "pose": fr["pose"].numpy().astype(np.float32),
+            "feat": fr["feat"].numpy().astype(np.float32), "visible": fr["visible"].numpy(),
             "vq": fr["vq"].numpy().astype(np.int32), "valid": perception.valid.copy(), "role": perception.role.copy(),
             "addr_in": first["addr_in"].numpy().astype(np.float32), "role_target": perception.role_target.copy(),
             "distractor_mask": perception.distractor_mask.copy(),

@@ -78,6 +78,9 @@ class OAWAM(nn.Module):
         self.world_head = WorldHead(cfg) if cfg.use_slots else None
         self.action_head = FlowActionHead(cfg)
         self.role_attn = RoleAttention(cfg) if cfg.use_slots and cfg.role_attention else None
+        # The learnable action query [ACT_Q] (paper §3.2): added to the token's frozen embedding row, which no
+        # Stage-0 loss reaches; trained in Stage II with the heads. Zero at init = the plain embedding row.
+        self.act_query = nn.Parameter(torch.zeros(cfg.hidden))
         self.register_buffer("vq_weights", vq_token_weights(V, self.vocab.vq_range, cfg.vq_token_weight), persistent=False)
 
     # ---- pieces -------------------------------------------------------------------------------
@@ -107,6 +110,7 @@ class OAWAM(nn.Module):
         ids, tt = batch["input_ids"], batch["token_type"]
         B, Lq = ids.shape
         x = self.trunk.embed_tokens(ids)  # (B, L, D)
+        x = x + (ids == self.vocab.act_q)[..., None].to(x.dtype) * self.act_query.to(x.dtype)
         slot_mask = tt == TokenType.SLOT  # (B, L)
         out: dict[str, torch.Tensor] = {}
         addr_rows = geometry = None
@@ -161,8 +165,18 @@ class OAWAM(nn.Module):
         fm = None
         if "actions" in batch:
             _need(batch, ("action_mask",))
-            fm = self.action_head.training_pair(out["cond"], batch["actions"])
-            terms["act"] = L.act_loss(fm["v"], fm["target"], batch["action_mask"])
+            K = cfg.flow_draws
+            if K == 1:
+                fm = self.action_head.training_pair(out["cond"], batch["actions"])
+                terms["act"] = L.act_loss(fm["v"], fm["target"], batch["action_mask"])
+            else:
+                # K (tau, eps) draws per sample on the same trunk forward: the same L_act (Eq. 5) in
+                # expectation, estimated with less variance for the cost of K action-head passes.
+                B = out["cond"].shape[0]
+                fmk = self.action_head.training_pair(out["cond"].repeat_interleave(K, 0),
+                                                     batch["actions"].repeat_interleave(K, 0))
+                terms["act"] = L.act_loss(fmk["v"], fmk["target"], batch["action_mask"].repeat_interleave(K, 0))
+                fm = {k: v.view(B, K, *v.shape[1:])[:, 0] for k, v in fmk.items()}  # draw 0 feeds L_compose
             out["v"] = fm["v"]
         if cfg.use_slots and w["world"] > 0:
             _need(batch, ("world_cnt", "world_pose", "world_mask"))

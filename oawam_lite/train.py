@@ -59,7 +59,7 @@ from .paths import checkpoints_dir
 STAGE_GROUPS: dict[int, tuple[str, ...]] = {
     0: ("trunk", "lm_head", "slots", "world_head"),
     1: ("slots", "world_head"),
-    2: ("slots", "world_head", "action_head", "role_attn"),
+    2: ("slots", "world_head", "action_head", "role_attn", "act_query"),
 }
 STAGE_NAMES = {0: "Stage 0 (trunk pretraining)", 1: "Stage I (slot-adapter alignment)",
                2: "Stage II (LoRA finetuning)"}
@@ -120,7 +120,7 @@ def set_trainable(model: nn.Module, stage: int) -> list[str]:
         mod = getattr(model, name, None)
         if mod is None:  # e.g. the holistic baseline has no slot stream, role_attention=False no role_attn
             continue
-        for p in mod.parameters():
+        for p in ([mod] if isinstance(mod, nn.Parameter) else mod.parameters()):
             p.requires_grad_(True)
     if stage == 2:
         for n, p in model.named_parameters():

@@ -63,3 +63,48 @@ def test_needs_frame_marks_exactly_the_query_histories():
 
 def test_n_queries():
     assert n_queries(280, 16) == 18 and n_queries(16, 16) == 1 and n_queries(17, 16) == 2
+
+
+def test_online_path_replays_a_demo_into_its_training_samples():
+    """No train/serve skew: a recorded episode's observations replayed through the policy's online path
+    (`OAWAMPolicy` -> `online_batch`, the demo's own actions executed) give, at every pivot, the model inputs
+    of that pivot's training sample (`perceive_episode` -> `make_sample` -> `collate`)."""
+    from oawam_lite.dataset import collate, fake_episode, fit_stats, make_sample, normalize_action, perceive_episode
+    from oawam_lite.language import TextTokenizer
+    from oawam_lite.model import OAWAM
+    from oawam_lite.perception import EpisodePerception
+    from oawam_lite.policy import OAWAMPolicy
+    from oawam_lite.vq import LiteVQ
+
+    torch.manual_seed(0)
+    cfg = get_config("debug", label_encoder="learned")
+    ep = fake_episode(cfg, n_frames=14, seed=2)
+    states = np.stack([o["state"] for o in ep["obs"]])
+    stats = fit_stats([ep["actions"]], [states])
+    per = EpisodePerception(cfg, LiteVQ(cfg).eval())
+    cached = perceive_episode(per, ep["obs"], bddl=ep["bddl"], instruction=ep["instruction"])
+    cached["actions"] = ep["actions"]
+    text_ids = TextTokenizer(cfg).encode(ep["instruction"])
+
+    reset = per.reset
+    per.reset = lambda obs, suite, task_id: reset(obs, bddl=ep["bddl"])
+    pol = OAWAMPolicy(OAWAM(cfg), cfg, stats, per, replan=1)  # a query, hence a pivot, at every step
+    pol.reset(ep["obs"][0], "libero_object", 0)
+    demo_norm = normalize_action(ep["actions"], stats)
+    for t, obs in enumerate(ep["obs"]):
+        pol.select_action(obs)
+        pol.act_window[-1] = demo_norm[t]  # the demo's action is the one executed after frame t
+    assert [r["t"] for r in pol.records] == list(range(len(ep["obs"])))
+    keys = ("input_ids", "token_type", "position_ids", "attn_mask", "slot_raw", "slot_addr_in", "slot_valid",
+            "slot_role", "slot_pose", "frame_index", "role_target", "distractor_mask")
+    for rec in pol.records:
+        t = rec["t"]
+        want = collate([make_sample(cfg, cached, t, stats, text_ids)], cfg)
+        for k in keys:
+            got, exp = rec["batch"][k], want[k]
+            assert got.shape == exp.shape, f"pivot {t}, '{k}': online {tuple(got.shape)} vs sample {tuple(exp.shape)}"
+            if got.dtype.is_floating_point:
+                err = float((got - exp).abs().max())
+                assert err <= 1e-5, f"pivot {t}, '{k}': online and training inputs differ by {err:.3g}"
+            else:
+                assert torch.equal(got, exp), f"pivot {t}, '{k}': online and training inputs differ"

@@ -138,12 +138,13 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
             s = episode_seed(seed, tid, k)
             k += 1
             rec = Recorder(env)
-            r = run_episode(env, seed=s, max_steps=cfg.demo_max_steps, record=rec)
+            r = run_episode(env, seed=s, max_steps=cfg.demo_max_steps, record=rec, noise=cfg.demo_noise)
             if not r["success"] or not rec.rows["actions"]:
                 failures += 1
                 fails_here += 1
                 continue
-            ep = rec.episode(dict(seed=s, failures_before=fails_here, init_state=rec.rows["states"][0]))
+            ep = rec.episode(dict(seed=s, failures_before=fails_here, init_state=rec.rows["states"][0],
+                                  demo_noise=cfg.demo_noise))
             part = write_demo_file(parts_dir / f"demo_{len(done):03d}.hdf5", [ep], attrs)
             done.append((part, ep["attrs"]))
             fails_here = 0

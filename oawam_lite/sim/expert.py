@@ -453,16 +453,24 @@ class ScriptedExpert:
 
 
 def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | None = None,
-                params: ExpertParams | None = None, record=None) -> dict:
+                params: ExpertParams | None = None, record=None, noise: float = 0.0) -> dict:
     """Reset `env` (sampled with `seed`, or a fixed `init_state`) and run the expert.
 
-    `record(obs, action)` is called before every step (demo writing). Returns
+    `record(obs, action)` is called before every step (demo writing) with the expert's own action,
+    the label a policy learns. `noise` > 0 executes that action plus Gaussian noise of this standard
+    deviation on the three translation dimensions (action units; 0.1 = 5 mm per step), seeded by `seed`:
+    DART-style disturbance injection, so the demonstrations visit states off the expert's ideal path
+    and label them with the expert's corrections (the closed-loop policy meets such states). The
+    gripper and rotation dimensions are executed as the expert emits them. Returns
     {success, steps, reason}. The episode stops at success (after 5 more steps so the
     scene is at rest), at the end of the plan, or at `max_steps`.
     """
+    if noise < 0:
+        raise ValueError(f"run_episode: noise must be >= 0, got {noise}")
     obs = env.reset(init_state=init_state, seed=seed)
     expert = ScriptedExpert(env, params)
     max_steps = max_steps or SUITE_MAX_STEPS.get(env.suite, 400) + 100
+    rng = np.random.default_rng(None if seed is None else seed + 7_919)
     t, succ_at = 0, None
     while t < max_steps:
         a = expert.act()
@@ -470,6 +478,9 @@ def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | 
             break
         if record is not None:
             record(obs, a)
+        if noise > 0:
+            a = a.copy()
+            a[:3] = np.clip(a[:3] + rng.normal(0.0, noise, 3), -1.0, 1.0)
         obs, _, done, _ = env.step(a)
         t += 1
         if done and succ_at is None:

@@ -1,4 +1,4 @@
-"""`oawam` command line: demos | expert | vq | cache | train | eval | tables | report | bench.
+"""`oawam` command line: demos | expert | vq | cache | train | train-all | eval | tables | report | bench.
 
 Each subcommand is a thin wrapper over one library function (imported lazily so
 `oawam --help` stays fast); the notebooks call the same functions.
@@ -49,6 +49,12 @@ def _cmd_train(a: argparse.Namespace) -> None:
     cfg = get_config(a.preset, stage=a.stage)
     train(cfg, variant_name=a.variant, steps=a.steps, out_dir=Path(a.out) if a.out else None,
           init=Path(a.init) if a.init else None, resume=a.resume)
+
+
+def _cmd_train_all(a: argparse.Namespace) -> None:
+    from .plan import SHIPPED, train_all
+
+    train_all(a.preset, variants=tuple(a.variants.split(",")) if a.variants else SHIPPED)
 
 
 def _cmd_eval(a: argparse.Namespace) -> None:
@@ -119,6 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="resume this stage from its last checkpoint")
     s.add_argument("--out", default=None)
     s.set_defaults(fn=_cmd_train)
+
+    s = sub.add_parser("train-all", help="train the shipped variants' stage chains (oawam_lite.plan; resumable)")
+    preset(s)
+    s.add_argument("--variants", default=None, help="comma-separated variants (default: every shipped one)")
+    s.set_defaults(fn=_cmd_train_all)
 
     s = sub.add_parser("eval", help="closed-loop rollouts on LIBERO (fixed init states) and perturbation axes")
     s.add_argument("--checkpoint", required=True)

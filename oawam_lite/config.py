@@ -107,6 +107,7 @@ class Config:
     weight_decay: float = 0.05
     grad_clip: float = 1.0
     ema_decay: float = 0.999
+    stage2_trunk: str = "lora"  # Stage II trunk: "lora" (paper's default route) or "full" (its full-FT alternative)
     lora_r: int = 8  # paper 32
     lora_alpha: int = 16  # paper 64
     lora_dropout: float = 0.05
@@ -177,6 +178,7 @@ def _validate(c: Config) -> None:
     _check(len(c.steps) == 3 and all(isinstance(s, int) and s >= 0 for s in c.steps), "steps",
            f"must be three non-negative ints (stage 0, I, II), got {c.steps!r}")
     _check(len(c.lr) == 3 and all(x > 0 for x in c.lr), "lr", f"must be three positive floats, got {c.lr!r}")
+    _check(c.stage2_trunk in ("lora", "full"), "stage2_trunk", f"must be 'lora' or 'full', got {c.stage2_trunk!r}")
     _check(c.head_pool in ("role", "mean"), "head_pool", f"must be 'role' or 'mean', got {c.head_pool!r}")
     _check(c.label_encoder in ("minilm", "learned", "t5"), "label_encoder",
            f"must be 'minilm', 'learned' or 't5', got {c.label_encoder!r}")

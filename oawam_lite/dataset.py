@@ -172,6 +172,18 @@ def demo_observations(demo: dict) -> list[dict]:
 
 
 # ---- the perception cache -----------------------------------------------------------------------
+def settle_frames(actions: np.ndarray) -> int:
+    """Leading no-op frames of a demo (zero motion, gripper open): the expert's wait for objects to settle.
+
+    The cache drops them, so a training episode starts from a settled scene at frame 0, as a closed-loop
+    episode does (`evaluate.run_episode` steps LIBERO's 10 settle no-ops before the policy's first frame).
+    At least one frame is always kept."""
+    a = np.asarray(actions)
+    still = (np.abs(a[:, :6]).max(-1) == 0) & (a[:, 6] < 0)
+    n = int(np.argmin(still)) if not still.all() else len(a) - 1
+    return min(n, len(a) - 1)
+
+
 def perceive_episode(perception, obs: list[dict], suite: str | None = None, task_id: int | None = None,
                      bddl: dict | None = None, instruction: str | None = None, chunk: int = 64) -> dict:
     """Run frozen perception over one episode's observations -> numpy arrays of the cache."""
@@ -214,7 +226,7 @@ def write_cache(cfg: Config, episodes: list[dict], out: Path | None = None, back
         np.savez(out / f"{e['key']}.npz", **arrays)
         index.append({"key": e["key"], "split": split[e["key"]], "n_frames": int(len(e["actions"])),
                       "instruction": e["instruction"], "suite": e.get("suite"), "task_id": e.get("task_id"),
-                      "source": e.get("source", "")})
+                      "source": e.get("source", ""), "settle_frames_dropped": int(e.get("settle_frames_dropped", 0))})
     train = [e for e in episodes if split[e["key"]] == "train"]
     stats = fit_stats([e["actions"] for e in train], [e["state"] for e in train], [e["key"] for e in train])
     (out / STATS_FILE).write_text(json.dumps(stats, indent=1))
@@ -242,8 +254,11 @@ def build_cache(cfg: Config, out: Path | None = None, vq=None, labels=None, max_
                 break
             demo = read_demo(path, i)
             task_id, _ = resolve_task(suite, demo["task_name"] or Path(path).name.replace("_demo.hdf5", ""))
-            ep = perceive_episode(perception, demo_observations(demo), suite, task_id, instruction=demo["instruction"])
-            ep.update(actions=np.asarray(demo["actions"], dtype=np.float32), instruction=demo["instruction"],
+            lead = settle_frames(demo["actions"])
+            ep = perceive_episode(perception, demo_observations(demo)[lead:], suite, task_id,
+                                  instruction=demo["instruction"])
+            ep.update(actions=np.asarray(demo["actions"][lead:], dtype=np.float32), instruction=demo["instruction"],
+                      settle_frames_dropped=np.int64(lead),
                       key=f"{suite}__t{task_id}__{Path(path).stem}__d{i}", suite=suite, task_id=task_id,
                       source=f"{path}:demo_{i}")
             episodes.append(ep)

@@ -112,8 +112,9 @@ def add_lora(model: nn.Module, cfg: Config) -> nn.Module:
     return model
 
 
-def set_trainable(model: nn.Module, stage: int) -> list[str]:
-    """Freeze everything, then unfreeze the stage's groups (+ LoRA in stage II). Returns trainable names."""
+def set_trainable(model: nn.Module, stage: int, full_trunk: bool = False) -> list[str]:
+    """Freeze everything, then unfreeze the stage's groups (+ LoRA in stage II, or the whole trunk with
+    `full_trunk`: the paper's full-finetuning alternative, App. G). Returns trainable names."""
     for p in model.parameters():
         p.requires_grad_(False)
     for name in STAGE_GROUPS[stage]:
@@ -124,7 +125,7 @@ def set_trainable(model: nn.Module, stage: int) -> list[str]:
             p.requires_grad_(True)
     if stage == 2:
         for n, p in model.named_parameters():
-            if "lora_" in n:
+            if "lora_" in n or (full_trunk and n.startswith("trunk.")):
                 p.requires_grad_(True)
     return [n for n, p in model.named_parameters() if p.requires_grad]
 
@@ -510,9 +511,10 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         if init_meta["variant"] != variant_name:
             warnings.warn(f"--init checkpoint is variant {init_meta['variant']!r}, this run {variant_name!r}",
                           stacklevel=2)
-    if stage == 2:
+    full_trunk = stage == 2 and cfg.stage2_trunk == "full"
+    if stage == 2 and not full_trunk:
         add_lora(model, cfg)
-    set_trainable(model, stage)
+    set_trainable(model, stage, full_trunk)
     model.to(d.device)
 
     from .losses import loss_weights, mask_width
@@ -577,10 +579,12 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     warned_nograd = False
     groups = [g for g in STAGE_GROUPS[stage] if getattr(_unwrap(model), g, None) is not None]
     meta_common = dict(preset=cfg.name, variant=variant_name, stage=stage, total_steps=total, data_stats=stats,
-                       config=dataclasses.asdict(cfg), trainable_groups=groups + (["lora"] if stage == 2 else []),
+                       config=dataclasses.asdict(cfg), trainable_groups=groups + (["lora"] if stage == 2 and not full_trunk else
+                                                                  ["trunk"] if full_trunk else []),
                        trainable_params=sum(p.numel() for _, p in named),
                        lora=dict(r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
-                                 targets=list(LORA_TARGETS), merged_into_weights=True) if stage == 2 else None,
+                                 targets=list(LORA_TARGETS), merged_into_weights=True)
+                       if stage == 2 and not full_trunk else None,
                        ema=dict(decay=cfg.ema_decay, warmup="min(decay, (1+step)/(10+step))",
                                 weights_are_ema=True) if stage == 2 else None,
                        init=None if init_meta is None else dict(path=str(init), preset=init_meta["preset"],

@@ -1,0 +1,113 @@
+"""The training plan of the shipped variants: one home for the stage chain (`oawam train-all`, notebooks).
+
+The paper trains one trunk for the A1 variants ("V2 retains identical ... trunk weights ... as V0", §4.4), so
+the kit trains **one Stage 0** (V0's, with the OA key-mask anneal of App. G) and starts every slot variant's
+Stage I from it; the OA switches (key mask, reset hook) then differ in Stages I and II. The A2-A4 variants
+(no-world, no-compose, mean-pool) differ only in Stage II's loss or head, so they start Stage II from V0's
+Stage I. The holistic baseline has no slot stream: its own Stage 0 (VQ loss on the same trunk, the only Stage
+0 loss it has) and Stage II.
+
+`plan(variants)` lists the stage runs in order, each with the checkpoint it starts from; `train_all` runs
+them: a finished stage (meta.json `complete`) is skipped, an interrupted one resumes exactly from its last
+saved update (`train(resume=True)`), and every stage prints its progress bar; between stages the time left
+is estimated from the seconds per update measured so far in this plan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import VARIANTS, Config, get_config, variant
+from .paths import checkpoints_dir
+
+SHIPPED = ("V0", "V1", "V2", "V3", "holistic", "no-world", "no-compose", "mean-pool")
+
+
+@dataclass(frozen=True)
+class StageRun:
+    variant: str  # the variant this run's checkpoint belongs to
+    stage: int
+    init: str | None  # "<variant>_stage<k>" of the checkpoint it starts from, or None (from scratch)
+
+    @property
+    def name(self) -> str:
+        return f"{self.variant}_stage{self.stage}"
+
+
+def chain(name: str) -> list[StageRun]:
+    """The stage runs that produce variant `name`'s Stage-II checkpoint (shared runs included)."""
+    if name not in VARIANTS:
+        raise ValueError(f"unknown variant '{name}'; valid: {sorted(VARIANTS)}")
+    if name == "holistic":
+        return [StageRun("holistic", 0, None), StageRun("holistic", 2, "holistic_stage0")]
+    s0 = StageRun("V0", 0, None)
+    if name in ("V0", "V1", "V2", "V3"):
+        return [s0, StageRun(name, 1, "V0_stage0"), StageRun(name, 2, f"{name}_stage1")]
+    return [s0, StageRun("V0", 1, "V0_stage0"), StageRun(name, 2, "V0_stage1")]  # A2-A4: from V0's Stage I
+
+
+def plan(variants=SHIPPED) -> list[StageRun]:
+    """Every stage run the variants need, each once, in an order where inits come first."""
+    out: list[StageRun] = []
+    for v in variants:
+        for r in chain(v):
+            if r not in out:
+                out.append(r)
+    return out
+
+
+def folder(cfg: Config, run: StageRun | str, root: Path | None = None) -> Path:
+    name = run if isinstance(run, str) else run.name
+    return (root or checkpoints_dir()) / f"{cfg.name}_{name}"
+
+
+def _meta(path: Path) -> dict | None:
+    p = path / "meta.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def status(cfg: Config, runs: list[StageRun], root: Path | None = None) -> list[dict]:
+    """Per run: done / partial (resumable, with its step) / todo."""
+    rows = []
+    for r in runs:
+        m = _meta(folder(cfg, r, root))
+        state = "todo" if m is None else "done" if m.get("complete") else "partial"
+        rows.append(dict(run=r.name, stage=r.stage, init=r.init, state=state,
+                         step=(m or {}).get("step", 0), total=cfg.steps[r.stage]))
+    return rows
+
+
+def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, dataset_fn=None, **overrides) -> list[Path]:
+    """Run `plan(variants)` for `preset` (resumable; see the module docstring). Returns the Stage-II folders."""
+    from .train import train
+
+    base = get_config(preset, **overrides)
+    runs = plan(variants)
+    rows = status(base, runs, root)
+    print("[train-all] plan: " + ", ".join(f"{r['run']} ({r['state']})" for r in rows))
+    sec_per_step: dict[int, float] = {}
+    t0 = time.time()
+    for i, r in enumerate(runs):
+        cfg = variant(dataclasses.replace(base, stage=r.stage), r.variant)
+        out = folder(base, r, root)
+        m = _meta(out)
+        if m is not None and m.get("complete"):
+            sec_per_step.setdefault(r.stage, float(m.get("s_per_step") or 0.0))
+            continue
+        est = sum(sec_per_step.get(q.stage, 0.0) * (base.steps[q.stage] - int((_meta(folder(base, q, root)) or {})
+                                                                          .get("step", 0)))
+                  for q in runs[i:] if not (_meta(folder(base, q, root)) or {}).get("complete"))
+        when = f"; time left at the s/update measured so far: {est / 60:.0f} min" if est else ""
+        print(f"[train-all] {i + 1}/{len(runs)} {r.name} from {r.init or 'scratch'}{when}", flush=True)
+        resume = m is not None and (out / "train_state.pt").is_file()
+        train(cfg, r.variant, out_dir=out, init=None if resume or r.init is None else folder(base, r.init, root),
+              resume=resume, save_every=max(1, base.steps[r.stage] // 10),
+              dataset=dataset_fn(cfg) if dataset_fn else None)
+        m = _meta(out) or {}
+        sec_per_step[r.stage] = float(m.get("s_per_step") or 0.0)
+    print(f"[train-all] done in {(time.time() - t0) / 60:.1f} min")
+    return [folder(base, f"{v}_stage2", root) for v in variants]

@@ -92,6 +92,7 @@ class Config:
     lambda_pose: float = 1.0  # lambda_p inside L_world (the paper leaves it open)
     vq_token_weight: float = 0.04  # CE weight on the VQ id range (1.0 elsewhere)
     compose_ramp_frac: float = 0.3
+    compose_samples: int = 0  # samples of a batch that L_compose's augmented second forward runs on (0 = all)
     role_until_frac: float = 0.5
     use_world: bool = True  # False = A3 "action only"
     use_compose: bool = True  # False = A4 "no consistency loss"
@@ -211,7 +212,8 @@ PRESETS: dict[str, Config] = {
     # lite: the SE(3) bias is off (it is optional in the paper; here it doubles a training step: measured
     # 2.85 vs 1.29 s per Stage-0 step), and few steps, so that the 16 stage runs of the shipped variants
     # train on this 2-core machine in about half an hour (scripts/train_all.sh; docs/training.md).
-    "lite": Config(name="lite", se3_bias=False, steps=(100, 50, 120), demos_per_task=20, demo_noise=0.15),
+    "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
+                   stage2_trunk="full", flow_draws=16, compose_samples=4),
     "paper": Config(
         name="paper", hidden=4096, n_layers=32, n_heads=32, ffn=11008, vocab_size=65536,
         max_positions=4096, addr_dim=32, n_max=16, feat_dim=1024, feat_proj_dim=256, label_dim=256,

@@ -195,11 +195,18 @@ class OAWAM(nn.Module):
             terms["role"] = L.role_loss(out["alpha"], batch["role_target"])
         if w["compose"] > 0 and fm is not None:
             _need(batch, ("distractor_mask",))
-            aug, perm = L.distractor_augment(batch)
+            B = batch["input_ids"].shape[0]
+            k = min(B, cfg.compose_samples) if cfg.compose_samples > 0 else B
+            # the augmented second forward on the first k samples of the batch (all of it when k = B)
+            sub = {n: (v[:k] if isinstance(v, torch.Tensor) and v.ndim > 0 and v.shape[0] == B else v)
+                   for n, v in batch.items()}
+            aug, perm = L.distractor_augment(sub)
             out2 = self.encode(aug, mw)
-            v2 = self.action_head.velocity(out2["cond"], interpolate(batch["actions"], fm["eps"], fm["tau"]), fm["tau"])
+            v2 = self.action_head.velocity(out2["cond"], interpolate(sub["actions"], fm["eps"][:k], fm["tau"][:k]),
+                                           fm["tau"][:k])
             a2 = L.align_to_original(out2["alpha"], perm) if "alpha" in out2 else None
-            terms["compose"] = L.compose_loss(out.get("alpha"), a2, fm["v"], v2)
+            a1 = out["alpha"][:k] if "alpha" in out else None
+            terms["compose"] = L.compose_loss(a1, a2, fm["v"][:k], v2)
         zero = out["hidden"].new_zeros(())
         total = zero
         for k, v in terms.items():

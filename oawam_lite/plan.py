@@ -105,8 +105,9 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
         print(f"[train-all] {i + 1}/{len(runs)} {r.name} from {r.init or 'scratch'}{when}", flush=True)
         resume = m is not None and (out / "train_state.pt").is_file()
         train(cfg, r.variant, out_dir=out, init=None if resume or r.init is None else folder(base, r.init, root),
-              resume=resume, save_every=max(1, base.steps[r.stage] // 10),
-              dataset=dataset_fn(cfg) if dataset_fn else None)
+              resume=resume, save_every=max(1, base.steps[r.stage] // 20),
+              dataset=dataset_fn(cfg) if dataset_fn else None,
+              snapshots=tuple(k * base.steps[2] // 4 for k in (1, 2, 3)) if r.stage == 2 and r.variant == "V0" else ())
         m = _meta(out) or {}
         sec_per_step[r.stage] = float(m.get("s_per_step") or 0.0)
     print(f"[train-all] done in {(time.time() - t0) / 60:.1f} min")

@@ -41,6 +41,7 @@ import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
 import warnings
@@ -449,7 +450,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
           init: Path | None = None, resume: bool = False, *, dataset: Any = None,
           collate: Callable | None = None, stop_after: int | None = None, save_every: int | None = None,
           half: bool = True, progress: bool = True, strategy: str | None = None,
-          model_fn: Callable[[Config], nn.Module] | None = None) -> Path:
+          model_fn: Callable[[Config], nn.Module] | None = None, snapshots: tuple[int, ...] = ()) -> Path:
     """Train stage `cfg.stage` of variant `variant_name`; returns the checkpoint folder.
 
     steps: updates in this stage (default cfg.steps[stage]); the schedules span all of them.
@@ -460,6 +461,8 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     save_every: also save a resumable checkpoint every this many updates.
     half: store model.safetensors in fp16 (the shipped size); the resume state stays fp32.
     model_fn: builds the model (default `OAWAM`); tests pass a tiny stand-in.
+    snapshots: updates (multiples of save_every) at which a copy of the policy checkpoint, without the
+        resume state, is kept beside it as `<out_dir>_step<k>` (learning-curve points).
     """
     cfg = variant(cfg, variant_name)
     stage = cfg.stage
@@ -689,6 +692,10 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                                  if k == "total" or weights.get(k, 0.0) > 0}, refresh=False)
             if save_every and (step + 1) % save_every == 0 and step + 1 < end:
                 save(step + 1)
+                if d.main and (step + 1) in snapshots:  # a learning-curve point: the policy at this update
+                    snap_dir = out_dir.parent / f"{out_dir.name}_step{step + 1}"
+                    shutil.rmtree(snap_dir, ignore_errors=True)
+                    shutil.copytree(out_dir, snap_dir, ignore=shutil.ignore_patterns(ckpt.STATE, "*.partial"))
         save(end)
     except KeyboardInterrupt:  # keep what was done: a resumable checkpoint at the last finished update
         if done > start:

@@ -4,8 +4,8 @@ import dataclasses
 
 import numpy as np
 import torch
-
 from helpers_model import make_batch
+
 from oawam_lite import losses as L
 from oawam_lite.config import get_config
 from oawam_lite.dataset import settle_frames

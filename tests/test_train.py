@@ -155,12 +155,25 @@ def test_each_stage_trains_only_its_groups(ds, chain, tmp_path, stage):
     assert changed <= allowed, f"stage {stage} changed {changed - allowed}"
     # every group the stage trains and the loss reaches moved
     expect = {0: {"trunk", "lm_head", "slots", "world_head"}, 1: {"slots", "world_head"},
-              2: {"lora", "slots", "world_head", "action_head", "role_attn"}}[stage]
+              2: {"lora", "slots", "world_head", "action_head", "role_attn", "act_query"}}[stage]
     assert changed == expect
     meta = ckpt.read_meta(out)
     assert meta["stage"] == stage and meta["trainable_params"] > 0
     if stage:
         assert meta["init"]["stage"] == stage - 1
+
+
+def test_stage2_full_trunk_route_trains_the_trunk_without_lora(ds, chain, tmp_path):
+    """stage2_trunk='full' (the paper's full-finetuning alternative, App. G): no LoRA, the trunk itself moves."""
+    cfg = get_config("debug", stage=2, stage2_trunk="full")
+    before, _ = ckpt.load_weights(chain[1])
+    out = train(cfg, steps=2, out_dir=tmp_path / "f", init=chain[1], dataset=ds, half=False, progress=False)
+    after = ckpt.load_train_state(out)["model"]
+    assert not any("lora_" in k for k in after)
+    changed = {_group(k) for k, v in after.items() if not torch.equal(v, before[k])}
+    assert changed == {"trunk", "slots", "world_head", "action_head", "role_attn", "act_query"}
+    meta = ckpt.read_meta(out)
+    assert meta["lora"] is None and "trunk" in meta["trainable_groups"]
 
 
 # ---- schedules ---------------------------------------------------------------------------------------
@@ -271,7 +284,7 @@ def test_holistic_chain_trains_on_a_dataset_opened_with_slots(ds, tmp_path):
     s2 = train(get_config("debug", stage=2), "holistic", steps=1, out_dir=tmp_path / "h2", init=s0, dataset=ds,
                progress=False)
     assert ckpt.read_meta(s0)["trainable_groups"] == ["trunk", "lm_head"]
-    assert ckpt.read_meta(s2)["trainable_groups"] == ["action_head", "lora"]
+    assert ckpt.read_meta(s2)["trainable_groups"] == ["action_head", "act_query", "lora"]
     model, meta = ckpt.load_model(s2)
     assert model.slots is None and meta["variant"] == "holistic"
 

@@ -1,5 +1,5 @@
 # Two commands a user needs (README quick start): `make report` and `make test`.
-.PHONY: setup test report report-from-scratch lint
+.PHONY: setup test report report-from-scratch train lint
 
 setup:
 	@bash scripts/setup.sh
@@ -15,6 +15,11 @@ report: setup
 ## Rebuild everything from scratch (demos, tokenizer, training, evaluation), then the report.
 report-from-scratch: setup
 	@MUJOCO_GL=egl PYOPENGL_PLATFORM=egl .venv/bin/oawam report --preset lite --from-scratch
+
+## The whole lite training, resumable: demos -> tokenizer (if absent) -> perception cache (if absent) -> every
+## shipped variant (oawam_lite.plan). Rerun after an interruption: finished work is skipped, a stage resumes.
+train: setup
+	@bash scripts/train.sh $${PRESET:-lite}
 
 lint: setup
 	@.venv/bin/ruff check oawam_lite tests bench

@@ -210,8 +210,10 @@ PRESETS: dict[str, Config] = {
         batch_size=4, lora_r=4, lora_alpha=8, demos_per_task=2, tasks_per_suite=1, demo_max_steps=300,
     ),
     # lite: the SE(3) bias is off (it is optional in the paper; here it doubles a training step: measured
-    # 2.85 vs 1.29 s per Stage-0 step), and few steps, so that the 16 stage runs of the shipped variants
-    # train on this 2-core machine in about half an hour (scripts/train_all.sh; docs/training.md).
+    # 2.85 vs 1.29 s per Stage-0 step). The Stage-II recipe that made the policy learn on a 2-core CPU
+    # (docs/training.md "The lite recipe"): 20 demos per task recorded with DART-style execution noise,
+    # the paper's full-finetuning route for the small trunk, 16 flow-matching draws per sample, L_compose's
+    # augmented second forward on 4 of the 16 samples, 2000 Stage-II updates (make train / oawam train-all).
     "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
                    stage2_trunk="full", flow_draws=16, compose_samples=4),
     "paper": Config(

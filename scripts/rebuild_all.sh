@@ -17,5 +17,5 @@ for s in $suites; do  # two processes, half of the tasks each (rendering is CPU-
 done
 $OAWAM vq --preset "$P"
 $OAWAM cache --preset "$P"
-bash scripts/train_all.sh "$P"
+$OAWAM train-all --preset "$P"
 bash scripts/eval_lite.sh

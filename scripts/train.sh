@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# `make train`: demos -> VQ tokenizer -> perception cache -> every shipped variant, each step resumable.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+P=${1:-lite}
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl}
+OAWAM=.venv/bin/oawam
+DATA=${OAWAM_DATA:-data}
+for suite in $(.venv/bin/python -c "from oawam_lite.config import get_config; print(' '.join(get_config('$P').suites))"); do
+  $OAWAM demos --preset "$P" --suite "$suite"            # skips finished task files, resumes parts
+done
+[[ -f $DATA/checkpoints/vq_$P.safetensors ]] || $OAWAM vq --preset "$P"
+[[ -f $DATA/cache/$P/index.json ]] || $OAWAM cache --preset "$P"
+$OAWAM train-all --preset "$P" ${VARIANTS:+--variants "$VARIANTS"}

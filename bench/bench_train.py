@@ -9,7 +9,9 @@ cache (`dataset.fake_episode` -> frozen perception -> cache; no simulator needed
 - `stage 0`, `stage I`, `stage II`: `oawam_lite.train.train` itself (V0), so the figures include the
   sampler, collate (sequence and mask building), the OA trunk, the heads, the loss terms (Stage II runs
   a second forward for L_compose) and the optimizer / EMA;
-- `same, no SE(3) bias`: stage 0 with the optional relative-geometry bias off, to show its share.
+- `same, no SE(3) bias`: stage 0 with the optional relative-geometry bias off, to show its share;
+- `stage II, old recipe`: Stage II as the lite preset had it before the working-policy recipe
+  (`OLD_STAGE2`), beside today's: samples per CPU-second and (tau, eps) draws per CPU-second of both.
 
 Throughput = training tokens per second = B * L / (median seconds per update, first update excluded),
 both by wall time and by the process's CPU time (with 1 thread the CPU time is what an idle core gives;
@@ -34,9 +36,12 @@ import tempfile
 import time
 from pathlib import Path
 
-KINDS = ("plain", "stage0", "stage0-nose3", "stage1", "stage2")
+KINDS = ("plain", "stage0", "stage0-nose3", "stage1", "stage2", "stage2-old")
 LABELS = {"plain": "plain causal trunk", "stage0": "OA-WAM stage 0", "stage0-nose3": "  same, no SE(3) bias",
-          "stage1": "OA-WAM stage I", "stage2": "OA-WAM stage II"}
+          "stage1": "OA-WAM stage I", "stage2": "OA-WAM stage II", "stage2-old": "  stage II, old recipe"}
+# The Stage-II recipe of the lite preset before the working-policy change (LoRA r=8 on a frozen trunk, one
+# flow-matching draw per sample, L_compose's second forward on the whole batch): the bench's "old" row.
+OLD_STAGE2 = dict(stage2_trunk="lora", flow_draws=1, compose_samples=0)
 
 
 def _rss_mb() -> float:
@@ -116,13 +121,16 @@ def run_one(kind: str, preset: str, cache: Path, steps: int, threads: int) -> di
     ds = SampleDataset(cfg, "train", cache=cache)
     ds[0]
     base = _rss_mb()
+    c = cfg
     if kind == "plain":
         secs, cpus, L = _plain(cfg, ds, steps)
         B = cfg.batch_size
     else:
         stage = int(kind[len("stage")])
         with tempfile.TemporaryDirectory() as tmp:
-            c = get_config(preset, stage=stage, se3_bias=not kind.endswith("-nose3"))
+            extra = OLD_STAGE2 if kind.endswith("-old") else {}
+            c = get_config(preset, stage=stage, se3_bias=not kind.endswith("-nose3") and get_config(preset).se3_bias,
+                           **extra)
             out = train(c, "V0", steps=steps, out_dir=Path(tmp) / "ck", dataset=ds, progress=False)
             log = read_log(out)
             secs, cpus = [float(r["sec"]) for r in log], [float(r["cpu_sec"]) for r in log]
@@ -130,7 +138,8 @@ def run_one(kind: str, preset: str, cache: Path, steps: int, threads: int) -> di
             B, L = cfg.batch_size, meta["tokens_per_step"] // cfg.batch_size
     sec = statistics.median(secs[1:] if len(secs) > 1 else secs)
     cpu = statistics.median(cpus[1:] if len(cpus) > 1 else cpus)
-    return {"kind": kind, "B": B, "L": L, "s_per_step": sec, "tokens_per_s": B * L / sec, "cpu_s_per_step": cpu,
+    K = c.flow_draws if kind.startswith("stage2") else 0
+    return {"kind": kind, "B": B, "L": L, "K": K, "s_per_step": sec, "tokens_per_s": B * L / sec, "cpu_s_per_step": cpu,
             "cpu_tokens_per_s": B * L / cpu,
             "peak_rss_mb": _rss_mb(), "rss_after_setup_mb": base, "threads": threads}
 
@@ -180,6 +189,12 @@ def main(argv=None) -> None:
               f"(goal >= 0.9; both train the full trunk on the same batches)")
     print("  (CPU time = this process's CPU seconds per update: with 1 thread it is the wall time an idle core "
           "would give, and it does not move with the load other processes put on the machine)")
+    new, old = (next((r for r in rows if r["kind"] == k), None) for k in ("stage2", "stage2-old"))
+    if new and old:
+        sps_new, sps_old = new["B"] / new["cpu_s_per_step"], old["B"] / old["cpu_s_per_step"]
+        print(f"  stage II samples per CPU-second: new recipe {sps_new:.2f}, old {sps_old:.2f} (new/old "
+              f"{sps_new / sps_old:.2f}); flow-matching draws per CPU-second: new {sps_new * new['K']:.1f}, "
+              f"old {sps_old * old['K']:.1f} (new/old {sps_new * new['K'] / (sps_old * old['K']):.1f})")
     peak = max(r["peak_rss_mb"] for r in rows)
     print(f"  peak memory of any row: {peak / 1024:.2f} GB (goal: lite training under ~6 GB)")
 

@@ -43,8 +43,9 @@ import numpy as np
 # ---- CSV schemas (tables.py reads these files) ---------------------------------------------------------------
 ROLLOUT_COLUMNS = ("checkpoint", "variant", "suite", "task", "axis", "level", "seed", "episode", "success", "steps")
 # extra per-episode facts: which init state, whether the target's mask was lost (perception failure), the
-# mean attention mass of role query r_1 on the target slot, the preset, and wall-clock seconds
-ROLLOUT_EXTRA = ("preset", "init_state", "target_lost", "target_attn", "wall_s")
+# mean attention mass of role query r_1 on the target slot, the preset, wall-clock seconds, and the sha256 of
+# the checkpoint's weights (meta.json), which ties each row to the exact weights that produced it
+ROLLOUT_EXTRA = ("preset", "init_state", "target_lost", "target_attn", "wall_s", "weights_sha256")
 SWAP_COLUMNS = ("checkpoint", "variant", "preset", "suite", "task", "seed", "episode", "init_state", "target_slot",
                 "swap_slot", "target_name", "swap_name", "intervention", "horizon", "cosine", "residual_norm",
                 "disp_norm")
@@ -326,10 +327,25 @@ def _run_job(job: dict) -> list[dict]:
                              task=job["task"], axis=job["axis"], level=job["level"], seed=seed, episode=ep,
                              success=r["success"], steps=r["steps"], preset=policy.cfg.name,
                              init_state=ep % job["n_init"], target_lost=r["target_lost"],
-                             target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2)))
+                             target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2),
+                             weights_sha256=job.get("weights_sha256", "")))
     finally:
         env.close()
     return rows
+
+
+def _done_episodes(out_csv: Path | str, sha: str) -> set[tuple]:
+    """(suite, task, axis, level, seed, episode) cells that `out_csv` already holds for the weights `sha`, so that an
+    interrupted evaluation resumes where it stopped instead of appending the same episodes twice."""
+    path = Path(out_csv)
+    if not sha or not path.exists() or path.stat().st_size == 0:
+        return set()
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames != list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA):
+            return set()  # append_rows refuses a foreign header with a clear error
+        return {(r["suite"], int(r["task"]), r["axis"], int(r["level"]), int(r["seed"]), int(r["episode"]))
+                for r in reader if r["weights_sha256"] == sha}
 
 
 def _spawn_pool(workers: int):
@@ -450,18 +466,27 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     tasks = _check_run(meta, suite, episodes, tasks)
     limit = int(max_steps or SUITE_MAX_STEPS[suite])
     name = _checkpoint_name(folder)
-    jobs = []
+    sha = meta.get("weights_sha256", "")
+    done = _done_episodes(out_csv, sha)
+    jobs, n_todo = [], 0
     for t in tasks:
         n_init = len(fixed_init_states(suite, t))
         for lv in levels:
             for s in seeds:  # a perturbed env is built per (level, seed): apply() happens once, before reset
-                eps = [(s, e) for e in range(episodes)]
+                eps = [(s, e) for e in range(episodes) if (suite, t, axis, lv, s, e) not in done]
+                if not eps:
+                    continue
+                n_todo += len(eps)
                 n_parts = max(1, workers // max(1, len(tasks) * len(levels) * len(seeds)))
                 for part in _split(eps, n_parts):
                     jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite,
                                      task=t, axis=axis, level=lv, seed=s, episodes=part, n_init=n_init,
-                                     max_steps=limit, video=None))
-    if video:
+                                     max_steps=limit, video=None, weights_sha256=sha))
+    n_all = len(tasks) * len(levels) * len(seeds) * episodes
+    if n_todo < n_all:
+        print(f"[eval] {n_all - n_todo} of {n_all} episodes of these weights are already in {out_csv}: "
+              f"running the other {n_todo}")
+    if video and jobs:
         jobs[0]["video"] = str(video)
     out_rows: list[dict] = []
     _BAR.update(k=0, n=0)
@@ -472,8 +497,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
         _BAR["k"] += sum(bool(r["success"]) for r in rows)
         _BAR["n"] += len(rows)
 
-    _run_jobs(jobs, workers, len(tasks) * len(levels) * len(seeds) * episodes,
-              f"eval {meta['variant']} {suite} {axis}", on_rows)
+    _run_jobs(jobs, workers, n_todo, f"eval {meta['variant']} {suite} {axis}", on_rows)
     df = pd.DataFrame(out_rows, columns=list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA))
     return df.sort_values(["task", "level", "seed", "episode"]).reset_index(drop=True)
 

@@ -94,12 +94,18 @@ def test_one_rollout_end_to_end_writes_csv_row_and_repeats(debug_checkpoint, tmp
     assert r["init_state"] == 0 and isinstance(bool(r["success"]), bool)
     assert r["steps"] == 12 or (r["success"] and r["steps"] < 12)  # the limit, unless the env said success
     assert (tmp_path / "roll.gif").stat().st_size > 0
-    # same checkpoint + same seed -> the same row again (appended, earlier row kept)
-    evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out, max_steps=12)
-    rows = pd.read_csv(out)
-    assert len(rows) == 2
+    from oawam_lite.checkpoint import read_meta
+
+    assert r["weights_sha256"] == read_meta(debug_checkpoint)["weights_sha256"]
+    # rerun into the same file: the episode of these weights is there already, so it resumes (nothing twice)
+    again = evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out,
+                     max_steps=12)
+    assert len(again) == 0 and len(pd.read_csv(out)) == 1
+    # same checkpoint + same seed into another file -> the same row again
+    out2 = tmp_path / "eval2.csv"
+    evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out2, max_steps=12)
     cols = ["success", "steps", "init_state", "target_lost", "target_attn"]
-    assert rows.iloc[0][cols].tolist() == rows.iloc[1][cols].tolist()
+    assert pd.read_csv(out2).iloc[0][cols].tolist() == rows.iloc[0][cols].tolist()
 
 
 @pytest.mark.sim

@@ -25,7 +25,8 @@ def _rollouts(variant, axis, k, n, suite="libero_object", level=0, seed=0, lost_
     """n episode rows of which the first k succeed."""
     return [dict(checkpoint=f"ck/{variant}", variant=variant, suite=suite, task=e % 3, axis=axis, level=level,
                  seed=seed, episode=e, success=e < k, steps=100 if e < k else 280, preset="debug", init_state=e,
-                 target_lost=bool(lost_every) and e % lost_every == 0, target_attn=0.5, wall_s=1.0)
+                 target_lost=bool(lost_every) and e % lost_every == 0, target_attn=0.5, wall_s=1.0,
+                 weights_sha256="0" * 64)
             for e in range(n)]
 
 

@@ -37,8 +37,18 @@ import time
 from pathlib import Path
 
 KINDS = ("plain", "stage0", "stage0-nose3", "stage1", "stage2", "stage2-old")
+# --profile: where one Stage-II update's time goes, by removing one piece at a time from the new recipe (each
+# row in its own process, same batches): the saving of a row is that piece's cost; `collate` times the sampler
+# + collation (sequence and mask building) alone; the rest of the update is the trunk's forward + backward,
+# the slot tokenizer, the action head and the optimizer.
+PROFILE = {"stage2-nocompose": dict(use_compose=False), "stage2-noworld": dict(use_world=False),
+           "stage2-novq": dict(lambda_vq=0.0), "stage2-K1": dict(flow_draws=1)}
+PROFILE_PIECES = {"stage2-nocompose": "second forward of L_compose", "stage2-noworld": "world head + L_world",
+                  "stage2-novq": "VQ logits over the vocabulary + L_vq", "stage2-K1": "the K-1 extra flow-matching draws"}
 LABELS = {"plain": "plain causal trunk", "stage0": "OA-WAM stage 0", "stage0-nose3": "  same, no SE(3) bias",
-          "stage1": "OA-WAM stage I", "stage2": "OA-WAM stage II", "stage2-old": "  stage II, old recipe"}
+          "stage1": "OA-WAM stage I", "stage2": "OA-WAM stage II", "stage2-old": "  stage II, old recipe",
+          "stage2-nocompose": "  II without L_compose", "stage2-noworld": "  II without L_world",
+          "stage2-novq": "  II without L_vq", "stage2-K1": "  II with 1 draw", "collate": "sampler + collate"}
 # The Stage-II recipe of the lite preset before the working-policy change (LoRA r=8 on a frozen trunk, one
 # flow-matching draw per sample, L_compose's second forward on the whole batch): the bench's "old" row.
 OLD_STAGE2 = dict(stage2_trunk="lora", flow_draws=1, compose_samples=0)
@@ -125,10 +135,21 @@ def run_one(kind: str, preset: str, cache: Path, steps: int, threads: int) -> di
     if kind == "plain":
         secs, cpus, L = _plain(cfg, ds, steps)
         B = cfg.batch_size
+    elif kind == "collate":
+        from oawam_lite.dataset import collate
+        from oawam_lite.train import IndexSampler
+
+        sampler, secs, cpus = IndexSampler(len(ds), seed=0), [], []
+        for _ in range(steps):
+            t0, c0 = time.perf_counter(), time.process_time()
+            batch = collate([ds[i] for i in sampler.next(cfg.batch_size)])
+            secs.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+        B, L = batch["input_ids"].shape
     else:
         stage = int(kind[len("stage")])
         with tempfile.TemporaryDirectory() as tmp:
-            extra = OLD_STAGE2 if kind.endswith("-old") else {}
+            extra = OLD_STAGE2 if kind.endswith("-old") else PROFILE.get(kind, {})
             c = get_config(preset, stage=stage, se3_bias=not kind.endswith("-nose3") and get_config(preset).se3_bias,
                            **extra)
             out = train(c, "V0", steps=steps, out_dir=Path(tmp) / "ck", dataset=ds, progress=False)
@@ -150,6 +171,7 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=5, help="updates per row (the first one is warm-up)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--kinds", default=",".join(KINDS))
+    p.add_argument("--profile", action="store_true", help="rows of where one Stage-II update's time goes")
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one row, print JSON
     p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -163,7 +185,8 @@ def main(argv=None) -> None:
               f"{a.steps} updates per row, threads={a.threads}, each row in its own process")
         rows = []
         env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
-        for kind in a.kinds.split(","):
+        kinds = ["stage2", *PROFILE, "collate"] if a.profile else a.kinds.split(",")
+        for kind in kinds:
             r = subprocess.run([sys.executable, __file__, "--one", kind, "--preset", a.preset, "--cache", str(cache),
                                 "--steps", str(a.steps), "--threads", str(a.threads)], capture_output=True, text=True,
                                env=env)
@@ -195,6 +218,17 @@ def main(argv=None) -> None:
         print(f"  stage II samples per CPU-second: new recipe {sps_new:.2f}, old {sps_old:.2f} (new/old "
               f"{sps_new / sps_old:.2f}); flow-matching draws per CPU-second: new {sps_new * new['K']:.1f}, "
               f"old {sps_old * old['K']:.1f} (new/old {sps_new * new['K'] / (sps_old * old['K']):.1f})")
+    if new and any(r["kind"] in PROFILE or r["kind"] == "collate" for r in rows):
+        full = new["cpu_s_per_step"]
+        print(f"  where one Stage-II update's {full:.3f} CPU-s go (saving when the piece is removed):")
+        rest = full
+        for r in rows:
+            if r["kind"] in PROFILE or r["kind"] == "collate":
+                cost = r["cpu_s_per_step"] if r["kind"] == "collate" else full - r["cpu_s_per_step"]
+                rest -= cost
+                name = PROFILE_PIECES.get(r["kind"], "sampler + collation").replace("K-1", str(new["K"] - 1))
+                print(f"    {name:40s} {cost:>7.3f} CPU-s  ({100 * cost / full:4.1f}%)")
+        print(f"    {'trunk fwd+bwd, slots, action head, optim':40s} {rest:>7.3f} CPU-s  ({100 * rest / full:4.1f}%)")
     peak = max(r["peak_rss_mb"] for r in rows)
     print(f"  peak memory of any row: {peak / 1024:.2f} GB (goal: lite training under ~6 GB)")
 

@@ -298,7 +298,7 @@ def _policy_for(checkpoint: str):
 def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int):
     from .sim.env import LiberoEnv
 
-    env = LiberoEnv(suite, task, cfg)
+    env = LiberoEnv(suite, task, cfg, wrist=False)  # the policy reads agentview RGB + masks, not the wrist view
     if axis != "none":
         from .sim import perturb
 

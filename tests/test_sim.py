@@ -62,6 +62,26 @@ def test_obs_contract_reset_step_close():
 
 
 @pytest.mark.sim
+def test_env_without_wrist_gives_the_same_agentview_and_masks():
+    """Evaluation renders no wrist view (the policy does not read it): what the policy reads is unchanged."""
+    from oawam_lite.sim.env import LiberoEnv
+
+    cfg = get_config("debug")
+    envs = [LiberoEnv("libero_object", 0, cfg), LiberoEnv("libero_object", 0, cfg, wrist=False)]
+    try:
+        a, b = (e.reset(init_state=1) for e in envs)
+        for _ in range(3):
+            a, b = (e.step(np.array([0.2, 0, 0.3, 0, 0, 0, -1.0]))[0] for e in envs)
+        assert "eye_in_hand_rgb" in a and "eye_in_hand_rgb" not in b
+        np.testing.assert_array_equal(a["agentview_rgb"], b["agentview_rgb"])
+        np.testing.assert_array_equal(a["seg"], b["seg"])
+        np.testing.assert_allclose(a["state"], b["state"])
+    finally:
+        for e in envs:
+            e.close()
+
+
+@pytest.mark.sim
 @pytest.mark.slow
 def test_100_resets_grow_memory_less_than_100mb():
     import resource

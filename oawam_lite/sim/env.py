@@ -14,7 +14,9 @@ returns the kit's observation dict (docs/interfaces.md):
     success          bool              the env's own BDDL success check
 
 with C = cfg.camera_size. Without cameras (`cameras=False`, used by the expert for speed)
-the three image keys are absent. LIBERO renders in OpenGL convention (bottom row first):
+the three image keys are absent; with `wrist=False` only `eye_in_hand_rgb` is (closed-loop evaluation
+builds its env so: the policy reads agentview RGB and masks only, and the wrist pass is ~1/4 of a
+camera step's CPU). LIBERO renders in OpenGL convention (bottom row first):
 images are flipped vertically here.
 
 Facts this module relies on (each checked here, design.md §4):
@@ -142,6 +144,7 @@ class LiberoEnv:
         cameras: render agentview + wrist (+ agentview segmentation); False = state only (fast).
         fast_render: override `cfg.fast_render`.
         camera_size: override `cfg.camera_size`.
+        wrist: also render the wrist camera (demonstrations keep it: LIBERO's hdf5 layout has it).
         bddl_file: build from this BDDL file instead of the task's (the layout perturbation uses it).
         build_seed: numpy's global RNG is seeded with it (default `cfg.seed`) before LIBERO builds the
             env: construction samples a layout whose traces survive later resets, so without it a
@@ -150,8 +153,9 @@ class LiberoEnv:
 
     def __init__(self, suite: str, task: int | str, cfg: Config, cameras: bool = True,
                  fast_render: bool | None = None, camera_size: int | None = None,
-                 bddl_file: str | Path | None = None, build_seed: int | None = None) -> None:
+                 bddl_file: str | Path | None = None, build_seed: int | None = None, wrist: bool = True) -> None:
         self.suite = suite
+        self.wrist = bool(wrist)
         self.task_id, self.task_name = resolve_task(suite, task)
         self.cfg = cfg
         self.cameras = cameras
@@ -176,8 +180,9 @@ class LiberoEnv:
         kw = dict(bddl_file_name=str(self.bddl_file), robots=["Panda"], controller="OSC_POSE",
                   control_freq=20, hard_reset=False, ignore_done=True, horizon=100_000)
         if self.cameras:
-            kw.update(has_offscreen_renderer=True, use_camera_obs=True, camera_names=[AGENTVIEW, WRIST],
-                      camera_heights=c, camera_widths=c, camera_segmentations=[["instance"], None])
+            names, segs = ([AGENTVIEW, WRIST], [["instance"], None]) if self.wrist else ([AGENTVIEW], [["instance"]])
+            kw.update(has_offscreen_renderer=True, use_camera_obs=True, camera_names=names,
+                      camera_heights=c, camera_widths=c, camera_segmentations=segs)
         else:
             kw.update(has_offscreen_renderer=False, use_camera_obs=False)
         return kw
@@ -319,7 +324,8 @@ class LiberoEnv:
         )
         if raw_obs is not None:
             obs["agentview_rgb"] = np.ascontiguousarray(raw_obs[f"{AGENTVIEW}_image"][::-1])
-            obs["eye_in_hand_rgb"] = np.ascontiguousarray(raw_obs[f"{WRIST}_image"][::-1])
+            if self.wrist:
+                obs["eye_in_hand_rgb"] = np.ascontiguousarray(raw_obs[f"{WRIST}_image"][::-1])
             obs["seg"] = np.ascontiguousarray(raw_obs[f"{AGENTVIEW}_segmentation_instance"][::-1, :, 0]).astype(np.int32)
         for tf in self.obs_transforms:
             obs = tf(obs)

@@ -115,7 +115,7 @@ class Config:
     seed: int = 0
     # ---- data (App. B) -----------------------------------------------------------------
     suites: tuple[str, ...] = ("libero_object",)
-    demos_per_task: int = 5  # lite: 5 per task of libero_object (software EGL rendering costs ~20 CPU-s a demo); paper 50
+    demos_per_task: int = 5  # per task (lite preset: 20 of libero_object, ~25-35 s of CPU each); paper 50
     tasks_per_suite: int = 10  # first k tasks of each suite
     demo_max_steps: int = 400
     demo_noise: float = 0.0  # DART-style translation noise executed (not recorded) while the expert demonstrates

@@ -1,7 +1,7 @@
 """Demonstrations on disk: LIBERO's hdf5 layout, written atomically, read with validation.
 
 The paper trains on LIBERO demonstrations (§4, App. B); the kit writes its own with the
-scripted expert (design.md §4) in LIBERO's layout, so LIBERO's human demos load through
+scripted expert (docs/design.md §4) in LIBERO's layout, so LIBERO's human demos load through
 the same reader. One file per task, `<task_name>_demo.hdf5`:
 
     data/                       attrs: env_name, env_args (JSON), problem_info (JSON), bddl_file_name,

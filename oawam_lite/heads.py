@@ -1,11 +1,11 @@
-"""The three heads read from the trunk's final hiddens (paper §3.4, Eq. 4-5; App. E).
+"""The three heads read from the trunk's final hiddens (paper §3.4, Eq. 4-5; App. D).
 
 - World head h_psi (Eq. 4): per-slot content branch LN -> Linear -> GELU -> Linear (to cnt_dim) and
   pose branch LN -> Linear -> GELU -> Linear (to 9); paper widths 4096->1024->256 and 4096->256->9.
-- Flow-matching action head h_xi (Eq. 5, Eq. 13): c = W_c H[ACT_Q]; an 8-block residual MLP on
+- Flow-matching action head h_xi (Eq. 5, Eq. 7): c = W_c H[ACT_Q]; an 8-block residual MLP on
   [c | flattened noisy chunk | 128-d sinusoidal tau] predicts the velocity. Training: tau ~ U(0,1),
   A_tau = tau A + (1 - tau) eps, target A - eps. Sampling: forward Euler from noise (4 steps).
-- Role attention (App. E, "optional per-step soft slot assignment"): R role queries over the last
+- Role attention (App. D, "optional per-step soft slot assignment"): R role queries over the last
   frame's slot hiddens give alpha (B, R, S) (used by L_role, L_compose and the target-attention
   diagnostic) and role readouts. With cfg.head_pool == 'role' the readouts, mixed by learned
   per-role gates, are added to H[ACT_Q] before W_c; 'mean' adds the mean over valid slots instead
@@ -110,7 +110,7 @@ class FlowActionHead(nn.Module):
 
     def sample(self, c: torch.Tensor, steps: int | None = None, generator: torch.Generator | None = None,
                noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Eq. 13: forward Euler from A^0 ~ N(0, I) to A^1 in `steps` steps (default cfg.euler_steps)."""
+        """Eq. 7: forward Euler from A^0 ~ N(0, I) to A^1 in `steps` steps (default cfg.euler_steps)."""
         steps = steps or self.default_steps
         B = c.shape[0]
         a = noise if noise is not None else torch.randn(B, self.horizon, self.action_dim, device=c.device,
@@ -155,7 +155,7 @@ def vq_logits(lm_head: nn.Linear, h_vq: torch.Tensor) -> torch.Tensor:
 
 
 def vq_token_weights(vocab_size: int, vq_range: range, vq_weight: float, device=None) -> torch.Tensor:
-    """(V,) CE weight per target id: `vq_weight` on the VQ id range, 1.0 elsewhere (App. E)."""
+    """(V,) CE weight per target id: `vq_weight` on the VQ id range, 1.0 elsewhere (App. D)."""
     w = torch.ones(vocab_size, device=device)
     w[vq_range.start:vq_range.stop] = vq_weight
     return w

@@ -1,4 +1,4 @@
-"""OA-WAM = slot encoder + object-addressable trunk + world / action / VQ heads (paper §3.2-3.5, App. C-E).
+"""OA-WAM = slot encoder + object-addressable trunk + world / action / VQ heads (paper §3.2-3.5, App. C-D).
 
 Data flow of one forward (Alg. 1-2 of App. A):
 

@@ -1,4 +1,4 @@
-"""Per-module parameter accounting (paper App. E "Per-module parameter accounting"; App. G LoRA route).
+"""Per-module parameter accounting (paper App. D "Per-module parameter accounting"; App. G LoRA route).
 
 `module_counts(model)` counts each module of an `OAWAM`; `lora_count(cfg)` counts the LoRA parameters
 `peft` adds to the trunk's seven projections (q, k, v, o, gate, up, down; r = cfg.lora_r, alpha =

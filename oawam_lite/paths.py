@@ -34,7 +34,7 @@ def shipped_checkpoints_dir() -> Path:
 
 
 def paper_tables_dir() -> Path:
-    """The paper's figures as CSV (copied from shared/paper/tables; labelled as the paper's)."""
+    """The paper's figures as CSV (transcribed from the paper: data/paper_tables/README.md; labelled as such)."""
     return REPO / "data" / "paper_tables"
 
 

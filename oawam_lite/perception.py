@@ -5,7 +5,7 @@ For each slot k of frame t the paper forms
     raw_k^t = [ f_k^t (256) | p_k^t (9) | l_k (256) | shape_k (15) ]           (+ the kit's 4 flags = 540)
 
 from SAM 3 masks, mask-pooled DINOv3 features, the simulator pose and the T5 label of the noun phrase;
-`addr_in_k = [l_k | f_k^(0)]` feeds f_addr once at t=0. The lite kit (design.md §3):
+`addr_in_k = [l_k | f_k^(0)]` feeds f_addr once at t=0. The lite kit (docs/design.md §3):
 
 - masks: the simulator's instance segmentation (`obs['seg']`, `obs['seg_names']`) instead of SAM 3;
   instance ids persist across frames, which stands in for SAM 3's concept tracking;

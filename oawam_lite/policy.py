@@ -1,4 +1,4 @@
-"""The closed-loop policy around an OA-WAM model (paper App. A Alg. 1 "inference step", App. E Eq. 13).
+"""The closed-loop policy around an OA-WAM model (paper App. A Alg. 1 "inference step", App. D Eq. 7).
 
 The model (`model.OAWAM`, an `nn.Module`) is kept apart from the policy that drives it in an episode, as
 lerobot's ACT policy does. `OAWAMPolicy`:

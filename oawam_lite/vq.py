@@ -3,7 +3,7 @@
 The paper encodes each 256x256 frame with Chameleon's frozen VQ-GAN (16x16 codes, 8192 entries) and
 mask-pools DINOv3 ViT-L/16 features (1024-d, then a linear map to 256) per object. Neither set of weights
 can be fetched offline, so the kit trains its own small VQ-VAE on its own rendered frames before Stage 0
-and freezes it (design.md §3):
+and freezes it (docs/design.md §3):
 
 - the encoder downsamples `cfg.image_size` to a `cfg.vq_grid` grid; its last feature map (width
   `cfg.feat_dim`) is the lite stand-in for DINOv3: it is mask-pooled per slot and passed through a FIXED

@@ -1,4 +1,4 @@
-"""Heads (paper §3.4, App. E): world head, flow-matching action head (2-D toy), role attention, VQ weights."""
+"""Heads (paper §3.4, App. D): world head, flow-matching action head (2-D toy), role attention, VQ weights."""
 
 import dataclasses
 

@@ -1,4 +1,4 @@
-"""Parameter accounting of the `paper` preset (built on the meta device) against the paper's table (App. E)."""
+"""Parameter accounting of the `paper` preset (built on the meta device) against the paper's table (App. D)."""
 
 import pandas as pd
 import pytest

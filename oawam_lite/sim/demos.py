@@ -1,4 +1,4 @@
-"""Demonstrations from the scripted expert, in LIBERO's hdf5 layout (design.md §4; paper App. B).
+"""Demonstrations from the scripted expert, in LIBERO's hdf5 layout (docs/design.md §4; paper App. B).
 
 `generate_suite(cfg, suite, per_task)` writes one `<task_name>_demo.hdf5` per task, each
 demo sampled from the task's initial-state distribution with a seeded numpy RNG (never

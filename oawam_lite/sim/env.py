@@ -1,4 +1,4 @@
-"""The real LIBERO benchmark as the kit sees it (design.md §4; paper §4 "Benchmarks").
+"""The real LIBERO benchmark as the kit sees it (docs/design.md §4; paper §4.1 "Setup").
 
 `LiberoEnv(suite, task, cfg)` wraps one LIBERO task (libero_spatial, libero_object,
 libero_goal, libero_10) built offscreen with robosuite 1.4's OSC_POSE controller, and
@@ -19,7 +19,7 @@ builds its env so: the policy reads agentview RGB and masks only, and the wrist 
 camera step's CPU). LIBERO renders in OpenGL convention (bottom row first):
 images are flipped vertically here.
 
-Facts this module relies on (each checked here, design.md §4):
+Facts this module relies on (each checked here, docs/design.md §4):
 - `hard_reset=False`: a reset re-samples the initial distribution inside the same
   MuJoCo model, so the render context and any model-parameter perturbation survive.
 - LIBERO's placement samplers draw from numpy's global RNG: `reset(seed=s)` seeds it, and the

@@ -1,4 +1,4 @@
-"""Scripted expert on privileged state: the kit's source of demonstrations (design.md §4).
+"""Scripted expert on privileged state: the kit's source of demonstrations (docs/design.md §4).
 
 The paper trains on LIBERO's human demonstrations (§4); they cannot be fetched offline,
 so the kit writes its own with this expert. It reads privileged simulator state (object
@@ -6,7 +6,7 @@ collision geometry, fixture sites, the BDDL goal) and emits OSC_POSE delta actio
 (dx, dy, dz in [-1, 1] x 5 cm, drot in [-1, 1] x 0.5 rad, gripper -1 open / +1 close),
 the same action space a policy uses.
 
-What made it work (design.md §4): plan from the collision geometry's vertices in the
+What made it work (docs/simulator.md): plan from the collision geometry's vertices in the
 world frame (body frames are rotated), wait for objects to settle after a reset, choose
 among several grasp yaws the one whose fingers clear neighbouring objects, and lower the
 object inside the container's `contain_region` before opening.

@@ -1,4 +1,4 @@
-"""Seven perturbation axes after LIBERO-plus (design.md §5; paper §4.3 "Robustness", Tab. libero_plus).
+"""Seven perturbation axes after LIBERO-plus (docs/design.md §5; paper §4.2 "Robustness benchmark", Table 2).
 
 The paper evaluates robustness on LIBERO-plus's seven axes. Its task files run offline for
 five axes only, so the kit applies all seven itself, to a live `LiberoEnv`, with graded

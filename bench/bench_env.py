@@ -1,6 +1,6 @@
 """ms per LIBERO env step with two 128x128 cameras + agentview segmentation: default vs fast rendering.
 
-One run, printed as a ratio (design.md §4: reflection, shadows and anti-aliasing off).
+One run, printed as a ratio (docs/design.md §4: reflection, shadows and anti-aliasing off).
 Run: `oawam bench env` or `.venv/bin/python bench/bench_env.py [--steps 30] [--size 128]`.
 The same env, task and actions are used for both settings; one render env per process,
 so the first is closed before the second is built.

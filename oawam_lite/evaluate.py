@@ -22,7 +22,7 @@ failure split of the diagnostics table).
 Determinism: each episode seeds numpy, torch and the policy's noise generator from (seed, task, axis,
 level, episode) alone (:func:`episode_seed`), so the same checkpoint and seed give the same rows whichever
 worker runs the episode. Episodes are spread over worker processes, one render env per process (robosuite
-cannot switch GL contexts, design.md §4); only the parent writes the CSV.
+cannot switch GL contexts, docs/design.md §4); only the parent writes the CSV.
 
 Heavy imports (torch, the simulator, the model) are inside functions so the table code can read the column
 lists without them.

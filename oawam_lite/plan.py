@@ -1,6 +1,6 @@
 """The training plan of the shipped variants: one home for the stage chain (`oawam train-all`, notebooks).
 
-The paper trains one trunk for the A1 variants ("V2 retains identical ... trunk weights ... as V0", §4.4), so
+The paper trains one trunk for the A1 variants ("V2 retains identical ... trunk weights ... as V0", §4.3), so
 the kit trains **one Stage 0** (V0's, with the OA key-mask anneal of App. G) and starts every slot variant's
 Stage I from it; the OA switches (key mask, reset hook) then differ in Stages I and II. The A2-A4 variants
 (no-world, no-compose, mean-pool) differ only in Stage II's loss or head, so they start Stage II from V0's

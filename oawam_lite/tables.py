@@ -17,9 +17,15 @@ paper's numbers (`oawam_lite.paper.paper_table`, always labelled as the paper's)
 
 Every rate carries its episode count and a 95% Wilson interval (:func:`wilson`); an average of rates (Geo
 Avg, Avg, LIBERO avg) carries a normal-approximation interval of the mean of independent rates
-(:func:`mean_rate_ci`); a mean of per-episode values (swap cosine, KL, L2) carries mean +- 1.96 s/sqrt(n).
+(:func:`mean_rate_ci`); a mean of per-episode values (swap cosine, KL, L2) carries mean +- t s/sqrt(n) with
+Student's t quantile for n - 1 degrees of freedom (:func:`t_quantile`; 12.7 for n = 2, not 1.96).
+Swap binding counts only the episodes whose end effector the swap moved by more than
+:data:`SWAP_MOVE_FLOOR_M` (mean residual); a variant whose arm did not move gets no cosine, and the tables show
+the fraction that moved. Permutation KL and action L2 are zero by construction for the kit's
+permutation-equivariant trunk; the tables that show them say so.
 A table whose CSV is missing says so; where the kit's numbers do not show the paper's pattern, the table
-says so in a sentence (:func:`pattern_sentence`).
+says so in a sentence (:func:`pattern_sentence`). The paper's numbers quoted in those sentences are read from
+the paper's CSVs (:func:`_paper`), never typed in here.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .evaluate import DIAG_COLUMNS, ROLLOUT_COLUMNS, SLOT_TYPES, SWAP_COLUMNS, TRAJ_COLUMNS
+from .evaluate import DIAG_COLUMNS, OSC_POS_SCALE, ROLLOUT_COLUMNS, SLOT_TYPES, SWAP_COLUMNS, TRAJ_COLUMNS
 from .exercises import exercise
 from .paper import markdown_table, paper_table
 
@@ -45,6 +51,12 @@ A1_VARIANTS = ("V2", "V1", "V3", "V0")
 A2_METHODS = {"V0": "OA-WAM (full)", "V1": "OA-WAM (V1; mask off)", "mean-pool": "OA-WAM (mean pool head)",
               "holistic": "holistic baseline (same trunk, no slots)"}
 Z95 = 1.959963984540054
+# Swap binding: an episode counts only where the swap moved the end effector by more than this. Unit: metres,
+# as the swap CSV's `residual_norm` (evaluate.swap_cosine: |mean_t (ee_swap_t - ee_orig_t)|, the mean
+# residual of the two rollouts' end-effector positions, obs["state"][:3], which are in metres).
+SWAP_MOVE_FLOOR_M = 0.01
+# Permutation KL (nats) and action L2 (m) at or below this are the float round-off of an exact zero.
+PERM_ZERO_TOL = 1e-4
 
 
 # ---- statistics -------------------------------------------------------------------------------------------
@@ -83,15 +95,95 @@ def mean_rate_ci(ks: Sequence[int], ns: Sequence[int], z: float = Z95) -> tuple[
     return mean, max(0.0, mean - half), min(1.0, mean + half)
 
 
-def mean_ci(x: Sequence[float], z: float = Z95) -> tuple[float, float, float, float, int]:
-    """(mean, std, lo, hi, n) of per-episode values; the interval is mean +- z s/sqrt(n) (nan for n < 2)."""
+def _betacf(a: float, b: float, x: float) -> float:
+    """The continued fraction of the regularized incomplete beta function (modified Lentz evaluation).
+
+    Returns K with I_x(a, b) = x^a (1 - x)^b / (a B(a, b)) * K, where K = 1 / (1 + d_1 / (1 + d_2 / (1 + ...))),
+    d_{2m+1} = -(a + m)(a + b + m) x / ((a + 2m)(a + 2m + 1)), d_{2m} = m (b - m) x / ((a + 2m - 1)(a + 2m)).
+    Converges fast for x < (a + 1) / (a + b + 2)."""
+    tiny, eps = 1e-300, 1e-15
+    f, c, d = 1.0, 1.0, 0.0  # f approximates the denominator 1 + d_1 / (1 + ...); b_j = 1 for every term
+    for j in range(1, 1000):
+        m = j // 2
+        if j % 2:
+            dj = -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))
+        else:
+            dj = m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m))
+        d = 1.0 + dj * d
+        d = 1.0 / (d if abs(d) > tiny else tiny)
+        c = 1.0 + dj / c
+        c = c if abs(c) > tiny else tiny
+        f *= c * d
+        if abs(c * d - 1.0) < eps:
+            break
+    return 1.0 / f
+
+
+def betainc_reg(a: float, b: float, x: float, y: float | None = None) -> float:
+    """Regularized incomplete beta function I_x(a, b), a, b > 0, x in [0, 1].
+
+    y: 1 - x when the caller has it without round-off (x close to 1); computed as 1 - x otherwise."""
+    if a <= 0 or b <= 0:
+        raise ValueError(f"betainc_reg: need a, b > 0, got a={a}, b={b}")
+    y = 1.0 - x if y is None else y
+    if x <= 0.0:
+        return 0.0
+    if y <= 0.0:
+        return 1.0
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log(y))
+    if x < (a + 1) / (a + b + 2):
+        return front * _betacf(a, b, x) / a
+    return 1.0 - front * _betacf(b, a, y) / b  # I_x(a, b) = 1 - I_{1-x}(b, a)
+
+
+def t_cdf(t: float, df: float) -> float:
+    """P(T <= t) for Student's t with `df` degrees of freedom: 1 - I_{df/(df+t^2)}(df/2, 1/2) / 2 for t >= 0."""
+    if df <= 0:
+        raise ValueError(f"t_cdf: need df > 0, got {df}")
+    t2 = t * t
+    tail = 0.5 * betainc_reg(df / 2, 0.5, df / (df + t2), t2 / (df + t2))
+    return 1.0 - tail if t >= 0 else tail
+
+
+def t_quantile(p: float, df: float) -> float:
+    """The p-quantile of Student's t with `df` degrees of freedom, by bisection on :func:`t_cdf`.
+
+    >>> round(t_quantile(0.975, 1), 3), round(t_quantile(0.975, 4), 3), round(t_quantile(0.975, 30), 3)
+    (12.706, 2.776, 2.042)
+    """
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"t_quantile: need 0 < p < 1, got {p}")
+    if df <= 0:
+        raise ValueError(f"t_quantile: need df > 0, got {df}")
+    if p == 0.5:
+        return 0.0
+    if p < 0.5:
+        return -t_quantile(1.0 - p, df)
+    lo, hi = 0.0, 1.0
+    while t_cdf(hi, df) < p:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if t_cdf(mid, df) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-12 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+def mean_ci(x: Sequence[float], level: float = 0.95) -> tuple[float, float, float, float, int]:
+    """(mean, std, lo, hi, n) of per-episode values (NaN dropped); the interval is mean +- t s/sqrt(n) with
+    Student's t quantile t_{(1 + level)/2, n - 1} (:func:`t_quantile`), not the normal 1.96, since n is small
+    here (nan for n < 2)."""
     a = np.asarray([v for v in x if v == v], dtype=np.float64)  # drop NaN
     n = len(a)
     if n == 0:
         return float("nan"), float("nan"), float("nan"), float("nan"), 0
     mean = float(a.mean())
     sd = float(a.std(ddof=1)) if n > 1 else float("nan")
-    half = z * sd / math.sqrt(n) if n > 1 else float("nan")
+    half = t_quantile(0.5 + level / 2, n - 1) * sd / math.sqrt(n) if n > 1 else float("nan")
     return mean, sd, mean - half, mean + half, n
 
 
@@ -132,7 +224,7 @@ def mean_of_rates(rates: Sequence[Rate]) -> Rate:
 
 
 def fmt_mean(x: Sequence[float], digits: int = 2) -> str:
-    """'0.42 +- 0.10 [0.36, 0.48] n=12' (mean +- std [95% CI of the mean] episodes), or 'not run'."""
+    """'0.42 +- 0.10 [0.36, 0.48] n=12' (mean +- std [95% t interval of the mean] episodes), or 'not run'."""
     mean, sd, lo, hi, n = mean_ci(x)
     if n == 0:
         return "not run"
@@ -172,6 +264,48 @@ def pattern_sentence(claim: str, a_name: str, a: Rate | tuple, b_name: str, b: R
 
 def _short(v: float) -> str:
     return f"{v:.3g}"
+
+
+# ---- the paper's numbers quoted in sentences (read from its CSVs, never typed in) ---------------------------------
+def _paper_rows(table: str) -> tuple[pd.DataFrame, str]:
+    df = paper_table(table)
+    return df, ("method" if "method" in df.columns else df.columns[0])
+
+
+def _paper(table: str, col: str, row: str = "OA-WAM") -> float:
+    """One number of the paper's CSV `table` (data/paper_tables/): column `col` of the row named `row`.
+
+    The row is the one whose name column ('method', else the first column) equals `row`, or else the single
+    one that starts with `row` followed by ' (' (A1's 'V0 (full OA-WAM)' is row 'V0')."""
+    df, key = _paper_rows(table)
+    names = df[key].astype(str)
+    hit = df[names == row]
+    if len(hit) != 1:
+        hit = df[names.str.startswith(f"{row} (")]
+    if len(hit) != 1:
+        raise ValueError(f"paper table '{table}': no single row '{row}' in column '{key}' ({list(names)})")
+    return float(hit[col].iloc[0])
+
+
+def _paper_best_other(table: str, col: str, exclude: str = "OA-WAM") -> float:
+    """The highest `col` among the paper's rows whose name does not start with `exclude` (the other methods)."""
+    df, key = _paper_rows(table)
+    return float(df[~df[key].astype(str).str.startswith(exclude)][col].max())
+
+
+def _n(v: float) -> str:
+    """A paper number as the paper prints it (no trailing zeros added)."""
+    return f"{v:g}"
+
+
+def paper_vs_interval(paper_pct: float, r: Rate) -> str:
+    """Where the paper's success (%) lies relative to the kit's 95% interval of `r`, as a verb phrase."""
+    x = paper_pct / 100
+    if r.lo <= x <= r.hi:
+        return "lies inside the kit's interval"
+    if x > r.hi:
+        return "**lies above** the kit's interval (the kit falls short of it)"
+    return "**lies below** the kit's interval (the kit does better than the paper reports)"
 
 
 # ---- reading the result files ----------------------------------------------------------------------------------
@@ -299,11 +433,9 @@ def table1(ro: pd.DataFrame, names: list[str], results: Path) -> str:
         for s, col in SUITE_COLUMNS.items():
             if (d["suite"] == s).any():
                 r = rate_of(d[d["suite"] == s])
-                verdict = ("lies inside" if r.lo <= po[col] / 100 <= r.hi else
-                           "**is far below**" if r.hi < po[col] / 100 else "is above")
                 lines.append(f"- {s}: the paper reports {po[col]:.1f}% for OA-WAM; the kit's lite V0 reaches "
                              f"{r.pct:.1f}% (95% CI {100 * r.lo:.1f}-{100 * r.hi:.1f}, n={r.n}), so the paper's "
-                             f"number {verdict} the kit's interval."
+                             f"number {paper_vs_interval(po[col], r)}."
                              + (" The lite model is a few-minute CPU training run on the kit's own scripted "
                                 "demonstrations, not the paper's 7B model; this gap is expected and is the "
                                 "main way the lite results differ from the paper's." if r.hi < po[col] / 100 else ""))
@@ -343,19 +475,24 @@ def table2(ro: pd.DataFrame, names: list[str], results: Path) -> str:
     lines += ["## The paper's Table 2 (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper_table("libero_plus")), "", "## Pattern check", ""]
     if len(pert) and "V0" in set(pert["variant"].astype(str)):
-        lines.append("- " + pattern_sentence("Paper: perturbations cost OA-WAM little (LP avg 83.9 vs LIBERO 97.8)",
-                                             "V0 on the perturbed axes", _lp_avg(ro, "V0"),
-                                             "V0 in distribution minus 15 points",
-                                             _shift(_libero_rate(ro, "V0"), -0.15)))
+        lp, lib = _paper("libero_plus", "avg"), _paper("libero_simpler", "libero_avg")
+        drop = round(lib - lp, 1)
+        lines.append("- " + pattern_sentence(f"Paper: perturbations cost OA-WAM little (LP avg {_n(lp)} vs LIBERO "
+                                             f"{_n(lib)})", "V0 on the perturbed axes", _lp_avg(ro, "V0"),
+                                             f"V0 in distribution minus the paper's drop ({_n(drop)} points)",
+                                             _shift(_libero_rate(ro, "V0"), -drop / 100)))
         if "holistic" in set(pert["variant"].astype(str)):
             geo = [a for a in GEO_AXES if _axis_rate(ro, "V0", a).n and _axis_rate(ro, "holistic", a).n]
             lines.append("- " + pattern_sentence(
-                f"Paper: OA-WAM leads on the geometric axes (Geo Avg 84.3 vs <= 79.5 for every holistic method); "
+                f"Paper: OA-WAM leads on the geometric axes (Geo Avg {_n(_paper('libero_plus', 'geo_avg'))} vs <= "
+                f"{_n(_paper_best_other('libero_plus', 'geo_avg'))} for every holistic method); "
                 f"kit, over {geo or 'no common geometric axis'}", "V0",
                 mean_of_rates([_axis_rate(ro, "V0", a) for a in geo]) if geo else NOT_RUN, "holistic",
                 mean_of_rates([_axis_rate(ro, "holistic", a) for a in geo]) if geo else NOT_RUN))
         if _axis_rate(ro, "V0", "noise").n and _axis_rate(ro, "V0", "light").n:
-            lines.append("- " + pattern_sentence("Paper: sensor noise is OA-WAM's weakest axis (75.6 vs light 96.5)",
+            lines.append("- " + pattern_sentence(f"Paper: sensor noise is OA-WAM's weakest axis "
+                                                 f"({_n(_paper('libero_plus', 'noise'))} vs light "
+                                                 f"{_n(_paper('libero_plus', 'light'))})",
                                                  "light", _axis_rate(ro, "V0", "light"), "noise",
                                                  _axis_rate(ro, "V0", "noise")))
     else:
@@ -370,17 +507,66 @@ def _shift(r: Rate, d: float) -> Rate:
     return Rate(r.k, r.n, max(0.0, r.lo + d), max(0.0, r.hi + d), mean=max(0.0, r.p + d))
 
 
-def _swap_stats(sw: pd.DataFrame, v: str) -> tuple[float, float, float, int]:
+_FLOOR = f"{100 * SWAP_MOVE_FLOOR_M:g} cm"
+
+
+def swap_moved(d: pd.DataFrame) -> pd.Series:
+    """Per swap row: did the swap move the end effector by more than :data:`SWAP_MOVE_FLOOR_M` (mean residual)?
+    A missing residual counts as not moved."""
+    return pd.to_numeric(d["residual_norm"], errors="coerce").fillna(0.0) > SWAP_MOVE_FLOOR_M
+
+
+def _swap_stats(sw: pd.DataFrame, v: str) -> tuple[float, float, float, int, int]:
+    """(mean cosine, lo, hi, episodes that moved, episodes) of variant v; the cosine is over the moved ones only,
+    so a variant whose arm never moved under the swap has n = 0 and no cosine (nan)."""
     d = sw[sw["variant"].astype(str) == v] if len(sw) else sw
-    mean, _, lo, hi, n = mean_ci(d["cosine"].tolist() if len(d) else [])
-    return mean, lo, hi, n
+    if not len(d):
+        return float("nan"), float("nan"), float("nan"), 0, 0
+    mean, _, lo, hi, n = mean_ci(d[swap_moved(d)]["cosine"].tolist())
+    return mean, lo, hi, n, len(d)
+
+
+def _did_not_move(total: int) -> str:
+    return f"- (did not move: 0/{total} episodes moved > {_FLOOR})"
+
+
+def _swap_cell(sw: pd.DataFrame, v: str, compact: bool = False) -> str:
+    """Swap binding of v with the fraction of episodes that moved; no cosine where none moved."""
+    d = sw[sw["variant"].astype(str) == v] if len(sw) else sw
+    if not len(d):
+        return "not run"
+    moved = swap_moved(d)
+    k, total = int(moved.sum()), len(d)
+    if k == 0:
+        return _did_not_move(total)
+    if compact:
+        m, lo, hi, n, _ = _swap_stats(sw, v)
+        cos = f"{m:.2f} [{lo:.2f}, {hi:.2f}] n={n}" if n > 1 else f"{m:.2f} n=1"
+    else:
+        cos = fmt_mean(d[moved]["cosine"].tolist())
+    return f"{cos} (moved {k}/{total})"
+
+
+def _swap_sentence(claim: str, sw: pd.DataFrame, a: str, b: str) -> str:
+    """pattern_sentence on swap binding, except that a variant whose arm did not move has no cosine to compare."""
+    sa, sb = _swap_stats(sw, a), _swap_stats(sw, b)
+    still = [(name, st) for name, st in ((a, sa), (b, sb)) if st[4] and not st[3]]
+    if still:
+        said = " and ".join(f"{name} (0/{st[4]} episodes moved > {_FLOOR})" for name, st in still)
+        other = [(name, st) for name, st in ((a, sa), (b, sb)) if st[3]]
+        tail = "".join(f"; {name}: {st[0]:.2f} over the {st[3]}/{st[4]} episodes that moved" for name, st in other)
+        has = "neither has a" if len(still) == 2 else "it has no"
+        return (f"{claim}: cannot be compared here: the end effector of {said} did not move under the swap, "
+                f"so {has} swap-binding cosine{tail}.")
+    return pattern_sentence(claim, a, sa[:4], b, sb[:4])
 
 
 def table_a1(ro: pd.DataFrame, sw: pd.DataFrame, names: list[str], results: Path) -> str:
     lines = ["# A1 (with V3, kit): the key-mask x reset-hook factorial", "",
              "LIBERO: in-distribution success (mean over suites run); LP camera / robot: the camera and robot-init "
-             "axes; LP avg: mean over the perturbation axes run; swap binding: mean cosine over A2 episodes "
-             "[95% CI] n.", ""]
+             "axes; LP avg: mean over the perturbation axes run; swap binding: mean cosine over the A2 episodes "
+             f"whose end effector the swap moved by more than {_FLOOR} [95% t interval] n (moved / episodes run); "
+             "a variant whose arm did not move has no cosine.", ""]
     have = [v for v in A1_VARIANTS if (len(ro) and (ro["variant"].astype(str) == v).any())
             or (len(sw) and (sw["variant"].astype(str) == v).any())]
     switches = {"V0": ("on", "on"), "V1": ("off", "on"), "V2": ("off", "off"), "V3": ("on", "off")}
@@ -389,25 +575,26 @@ def table_a1(ro: pd.DataFrame, sw: pd.DataFrame, names: list[str], results: Path
     else:
         rows = []
         for v in have:
-            m, lo, hi, n = _swap_stats(sw, v)
             rows.append({"variant (kit)": v, "key_mask": switches[v][0], "reset_hook": switches[v][1],
                          "libero": str(_libero_rate(ro, v)) if len(ro) else "not run",
                          "lp_camera": str(_axis_rate(ro, v, "camera")) if len(ro) else "not run",
                          "lp_robot": str(_axis_rate(ro, v, "robot")) if len(ro) else "not run",
                          "lp_avg": str(_lp_avg(ro, v)) if len(ro) else "not run",
-                         "swap_binding": f"{m:.2f} [{lo:.2f}, {hi:.2f}] n={n}" if n > 1 else
-                         (f"{m:.2f} n=1" if n == 1 else "not run")})
+                         "swap_binding": _swap_cell(sw, v, compact=True)})
         lines += [markdown_table(pd.DataFrame(rows)), "", f"Sources: rollouts {names[0] or '-'}; swap {names[1] or '-'}.", ""]
     lines += ["## The paper's A1 and V3 tables (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper_table("ablation_oa")), "", "## Pattern check", ""]
     if have:
+        def said(col: str, a: str, b: str) -> str:
+            return f"({_n(_paper('ablation_oa', col, a))} vs {_n(_paper('ablation_oa', col, b))})"
+
         for a, b in (("V0", "V1"), ("V0", "V2"), ("V0", "V3"), ("V3", "V1")):
             if len(ro):
-                lines.append("- " + pattern_sentence(f"Paper: {a} above {b} on LP camera", a, _axis_rate(ro, a, "camera"),
-                                                     b, _axis_rate(ro, b, "camera")))
+                lines.append("- " + pattern_sentence(f"Paper: {a} above {b} on LP camera {said('lp_camera', a, b)}",
+                                                     a, _axis_rate(ro, a, "camera"), b, _axis_rate(ro, b, "camera")))
         for a, b in (("V0", "V1"), ("V1", "V2"), ("V0", "V3")):
-            lines.append("- " + pattern_sentence(f"Paper: {a} above {b} on swap binding", a, _swap_stats(sw, a), b,
-                                                 _swap_stats(sw, b)))
+            lines.append("- " + _swap_sentence(f"Paper: {a} above {b} on swap binding {said('swap_binding', a, b)}",
+                                               sw, a, b))
     return "\n".join(lines) + "\n"
 
 
@@ -416,16 +603,22 @@ def table_a2(sw: pd.DataFrame, names: list[str], results: Path) -> str:
              "Each episode runs twice from the same fixed init state and seed, once as is and once with the target "
              "slot's address swapped with another in-scene slot's (everything else fixed). Swap binding is the "
              "cosine between the mean end-effector residual (swapped minus unswapped) and the displacement from the "
-             "target towards the swapped object. Cells: mean +- std over episodes [95% CI of the mean] n=episodes.",
-             ""]
+             "target towards the swapped object. An episode counts only where the swap moved the end effector: "
+             f"mean residual above {_FLOOR} (`residual_norm`, m); a policy that does not react to the swap has no "
+             "direction to score, so a variant none of whose episodes moved gets no cosine. Cells: mean +- std over "
+             "the moved episodes [95% t interval of the mean] n=moved episodes; `moved`: % of episodes that moved "
+             "[95% Wilson interval] n=episodes run.", ""]
     if not len(sw):
         lines += [_missing("swap-binding rows", results, "bash scripts/eval_lite.sh"), ""]
     else:
         rows = []
         for v in _variants(sw, tuple(A2_METHODS)):
             d = sw[sw["variant"].astype(str) == v]
+            moved = swap_moved(d)
             rows.append({"method (kit, measured)": A2_METHODS.get(v, v), "variant": v,
-                         "swap_binding": fmt_mean(d["cosine"].tolist()),
+                         "swap_binding": fmt_mean(d[moved]["cosine"].tolist()) if moved.any()
+                         else _did_not_move(len(d)),
+                         f"moved > {_FLOOR} (%)": str(Rate(int(moved.sum()), len(d))),
                          "intervention": ",".join(sorted(set(d["intervention"].astype(str)))),
                          "median residual norm (m)": f"{float(np.median(d['residual_norm'])):.3f}"})
         lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, sw), "",
@@ -434,13 +627,20 @@ def table_a2(sw: pd.DataFrame, names: list[str], results: Path) -> str:
     lines += ["## The paper's A2 table (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper_table("swap_binding")), "", "## Pattern check", ""]
     if len(sw):
+        full = _paper("swap_binding", "swap_binding", "OA-WAM (full)")
+        others = {"V1": f"{_n(_paper('swap_binding', 'swap_binding', A2_METHODS['V1']))}",
+                  "mean-pool": f"{_n(_paper('swap_binding', 'swap_binding', A2_METHODS['mean-pool']))}",
+                  "holistic": f"<= {_n(_paper_best_other('swap_binding', 'swap_binding'))} for every holistic method"}
         for b in ("V1", "mean-pool", "holistic"):
-            lines.append("- " + pattern_sentence(f"Paper: full OA-WAM binds far more than {A2_METHODS[b]} "
-                                                 f"(0.87 vs <= 0.19)", "V0", _swap_stats(sw, "V0"), b,
-                                                 _swap_stats(sw, b)))
-        m, lo, hi, n = _swap_stats(sw, "V0")
-        if n and m < 0.5:
-            lines.append(f"- The kit's V0 swap binding ({m:.2f}) is well below the paper's 0.87: at lite scale the "
+            lines.append("- " + _swap_sentence(f"Paper: full OA-WAM binds far more than {A2_METHODS[b]} "
+                                               f"({_n(full)} vs {others[b]})", sw, "V0", b))
+        m, lo, hi, n, total = _swap_stats(sw, "V0")
+        if total and not n:
+            lines.append(f"- The kit's V0 did not move under the swap (0/{total} episodes moved more than {_FLOOR}): "
+                         f"at lite scale the policy does not react to the target's address, so it has no swap-binding "
+                         f"cosine to set beside the paper's {_n(full)}.")
+        elif n and m < 0.5:
+            lines.append(f"- The kit's V0 swap binding ({m:.2f}) is well below the paper's {_n(full)}: at lite scale the "
                          f"policy does not (yet) route its reach through the target's address as strongly.")
     return "\n".join(lines) + "\n"
 
@@ -459,18 +659,61 @@ def table_a3(ro: pd.DataFrame, names: list[str], results: Path) -> str:
     lines += ["## The paper's A3 table (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper_table("ablation_world_head")), "", "## Pattern check", ""]
     if len(have) == 2:
-        lines.append("- " + pattern_sentence("Paper: the world head helps in distribution (97.8 vs 95.6)", "V0",
+        def said(col: str) -> str:
+            return (f"({_n(_paper('ablation_world_head', col, 'with world (ours)'))} vs "
+                    f"{_n(_paper('ablation_world_head', col, 'action only'))})")
+
+        lines.append("- " + pattern_sentence(f"Paper: the world head helps in distribution {said('libero')}", "V0",
                                              _libero_rate(ro, "V0"), "no-world", _libero_rate(ro, "no-world")))
-        lines.append("- " + pattern_sentence("Paper: the world head helps on LP camera (80.5 vs 73.4)", "V0",
+        lines.append("- " + pattern_sentence(f"Paper: the world head helps on LP camera {said('lp_camera')}", "V0",
                                              _axis_rate(ro, "V0", "camera"), "no-world",
                                              _axis_rate(ro, "no-world", "camera")))
     return "\n".join(lines) + "\n"
 
 
+_DAGGER = "\u2020"
+_PERM_NAMES = {"perm_kl": "permutation KL", "action_l2": "action L2"}
+
+
+def _perm_zero(values: Sequence[float]) -> bool:
+    """True when there are values and every one is 0 up to float round-off (:data:`PERM_ZERO_TOL`)."""
+    a = np.asarray([v for v in values if v == v], dtype=np.float64)
+    return bool(len(a)) and bool(np.all(np.abs(a) <= PERM_ZERO_TOL))
+
+
+def perm_note(dg: pd.DataFrame, cols: Sequence[str]) -> str:
+    """The footnote under a table that shows permutation KL / action L2: zero by construction, not a finding.
+
+    The kit's trunk is permutation-equivariant over a frame's slots and its action head reads them as a set, so
+    permuting the distractor slots cannot change alpha (put back in order) or the action chunk. A non-zero value
+    above round-off is named, as a fault of the probe or of the variant's trunk, not as a result."""
+    names = " and ".join(_PERM_NAMES[c] for c in cols)
+    text = (f"{_DAGGER} {names[0].upper() + names[1:]}: **zero by construction, not a finding.** The kit's trunk "
+            "is permutation-equivariant over the slots of a frame (every slot of a frame on one RoPE position, "
+            "`sequence.position_ids`; no slot-index embedding; the same weights on every slot row) and the action "
+            "head reads the slots as a set, so permuting the distractor slots changes neither alpha (put back in "
+            "order) nor the action chunk (`tests/test_model.py` checks both to 1e-5). For every "
+            f"slotted variant the kit's {names} {'are' if len(cols) > 1 else 'is'} 0 up to float round-off "
+            f"(<= {PERM_ZERO_TOL:g}) whatever the model learned: {'they say' if len(cols) > 1 else 'it says'} "
+            "nothing about L_compose or the OA constraint and cannot be set beside the paper's non-zero numbers.")
+    bad = []
+    if len(dg):
+        for v in _variants(dg):
+            d = dg[dg["variant"].astype(str) == v]
+            for c in cols:
+                x = pd.to_numeric(d[c], errors="coerce").dropna()
+                if len(x) and not _perm_zero(x.tolist()):
+                    bad.append(f"{v} {c} up to {float(x.abs().max()):.3g}")
+    if bad:
+        text += (f" **Not zero here: {'; '.join(bad)}.** An equivariant trunk cannot give this: check the probe "
+                 "(`evaluate.probe_batch`) or that variant's trunk before reading it as a result.")
+    return text
+
+
 def table_a4(ro: pd.DataFrame, dg: pd.DataFrame, names_ro: list[str], names_dg: list[str], results: Path) -> str:
     lines = ["# A4 (kit): the distractor-consistency loss", "",
              "LP layout: success on the layout axis [95% interval] n; perm. KL and insertion drift: mean +- std over "
-             "episodes [95% CI] n (lower is better).", ""]
+             f"episodes [95% t interval] n (lower is better); perm. KL {_DAGGER}: see the note under the table.", ""]
     have = [v for v in ("no-compose", "V0") if (len(ro) and (ro["variant"].astype(str) == v).any())
             or (len(dg) and (dg["variant"].astype(str) == v).any())]
     if "no-compose" not in have:
@@ -481,21 +724,32 @@ def table_a4(ro: pd.DataFrame, dg: pd.DataFrame, names_ro: list[str], names_dg: 
             d = dg[dg["variant"].astype(str) == v] if len(dg) else dg
             rows.append({"consistency loss (kit)": {"no-compose": "none", "V0": "full (V0)"}[v],
                          "lp_layout": str(_axis_rate(ro, v, "layout")) if len(ro) else "not run",
-                         "perm_kl": fmt_mean(d["perm_kl"].tolist(), 3) if len(d) else "not run",
+                         f"perm_kl {_DAGGER}": fmt_mean(d["perm_kl"].tolist(), 3) if len(d) else "not run",
                          "insertion_drift": fmt_mean(d["insertion_drift"].tolist(), 3) if len(d) else "not run"})
-        lines += [markdown_table(pd.DataFrame(rows)), "",
-                  f"Sources: rollouts {names_ro or '-'}; diagnostics {names_dg or '-'}.", ""]
+        lines += [markdown_table(pd.DataFrame(rows)), ""]
+        if len(dg):
+            lines += [perm_note(dg[dg["variant"].astype(str).isin(have)], ["perm_kl"]), ""]
+        lines += [f"Sources: rollouts {names_ro or '-'}; diagnostics {names_dg or '-'}.", ""]
     lines += ["## The paper's A4 table (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper_table("ablation_compose")), "", "## Pattern check", ""]
+    def said(col: str) -> str:
+        return (f"({_n(_paper('ablation_compose', col, 'full (ours)'))} vs "
+                f"{_n(_paper('ablation_compose', col, 'none'))})")
+
     if len(have) == 2 and len(dg):
-        for col, claim in (("perm_kl", "Paper: L_compose lowers permutation KL (0.04 vs 0.21)"),
-                           ("insertion_drift", "Paper: L_compose lowers insertion drift (0.05 vs 0.19)")):
-            a = mean_ci(dg[dg["variant"] == "V0"][col].tolist())
-            b = mean_ci(dg[dg["variant"] == "no-compose"][col].tolist())
+        for col, claim in (("perm_kl", f"Paper: L_compose lowers permutation KL {said('perm_kl')}"),
+                           ("insertion_drift", f"Paper: L_compose lowers insertion drift {said('insertion_drift')}")):
+            va, vb = dg[dg["variant"] == "V0"][col].tolist(), dg[dg["variant"] == "no-compose"][col].tolist()
+            if col == "perm_kl" and _perm_zero(va) and _perm_zero(vb):
+                lines.append(f"- {claim}: cannot be checked here, the kit's permutation KL is 0 by construction for "
+                             f"both V0 and no-compose (its trunk is permutation-equivariant; note {_DAGGER}), with or "
+                             "without the loss.")
+                continue
+            a, b = mean_ci(va), mean_ci(vb)
             lines.append("- " + pattern_sentence(claim, "V0", (a[0], a[2], a[3], a[4]), "no-compose",
                                                  (b[0], b[2], b[3], b[4]), higher_is_better=False))
     if len(have) == 2 and len(ro):
-        lines.append("- " + pattern_sentence("Paper: L_compose helps on LP layout (82.8 vs 78.5)", "V0",
+        lines.append("- " + pattern_sentence(f"Paper: L_compose helps on LP layout {said('lp_layout')}", "V0",
                                              _axis_rate(ro, "V0", "layout"), "no-compose",
                                              _axis_rate(ro, "no-compose", "layout")))
     return "\n".join(lines) + "\n"
@@ -523,10 +777,12 @@ def table_diagnostics(ro, dg, sw, names, results: Path) -> str:
     lines = ["# Diagnostics (kit), after the paper's App. I table", "",
              "target attn.: alpha mass of role query r_1 on the language-bound target slot; perm. KL / action L2: "
              "change of alpha (KL) and of the un-normalized action chunk (L2 of the translation part, in the "
-             "controller's units x 0.05 m per unit) under a random permutation of the distractor slots; ins. drift: "
+             f"controller's units x {OSC_POS_SCALE:g} m per unit) under a random permutation of the distractor slots; ins. drift: "
              "L2 change of the normalized action chunk when a distractor slot is inserted into a padding slot; "
              "failures: % of episodes that failed with the target's mask lost in some frame (perception) or not "
-             "(policy). Cells: mean +- std [95% CI] n=episodes.", ""]
+             f"(policy); swap binding: as in A2, over the episodes whose end effector the swap moved by more than "
+             f"{_FLOOR} (moved / episodes run), no cosine where none moved; {_DAGGER}: see the note under the "
+             "table. Cells: mean +- std [95% t interval] n=episodes.", ""]
     vs = _variants(pd.concat([d[["variant"]] for d in (ro, dg, sw) if len(d)], ignore_index=True)) \
         if any(len(d) for d in (ro, dg, sw)) else []
     if not vs:
@@ -535,29 +791,31 @@ def table_diagnostics(ro, dg, sw, names, results: Path) -> str:
         rows = []
         for v in vs:
             d = dg[dg["variant"].astype(str) == v] if len(dg) else dg
-            s = sw[sw["variant"].astype(str) == v] if len(sw) else sw
             pf, qf, n, scope = failure_split(ro, v) if len(ro) else (float("nan"), float("nan"), 0, "-")
             rows.append({"variant (kit)": v,
                          "target_attn": fmt_mean(d["target_attn"].tolist()) if len(d) else "not run",
-                         "swap_binding": fmt_mean(s["cosine"].tolist()) if len(s) else "not run",
-                         "perm_kl": fmt_mean(d["perm_kl"].tolist(), 3) if len(d) else "not run",
-                         "action_l2_m": fmt_mean(d["action_l2"].tolist(), 3) if len(d) else "not run",
+                         "swap_binding": _swap_cell(sw, v),
+                         f"perm_kl {_DAGGER}": fmt_mean(d["perm_kl"].tolist(), 3) if len(d) else "not run",
+                         f"action_l2_m {_DAGGER}": fmt_mean(d["action_l2"].tolist(), 3) if len(d) else "not run",
                          "insertion_drift": fmt_mean(d["insertion_drift"].tolist(), 3) if len(d) else "not run",
                          "perception / policy failure (%)": f"{pf:.1f} / {qf:.1f} (n={n}, {scope})" if n else "not run"})
-        lines += [markdown_table(pd.DataFrame(rows)), "",
+        lines += [markdown_table(pd.DataFrame(rows)), "", perm_note(dg, ["perm_kl", "action_l2"]), "",
                   f"Sources: rollouts {names[0] or '-'}; diagnostics {names[1] or '-'}; swap {names[2] or '-'}.", ""]
     lines += ["## The paper's diagnostics table (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper_table("diagnostics")), "", "## Pattern check", ""]
     if len(dg) and (dg["variant"] == "V0").any():
         ta = mean_ci(dg[dg["variant"] == "V0"]["target_attn"].tolist())
-        lines.append(f"- Paper: role query r_1 puts 0.81 of its mass on the target. Kit V0: {ta[0]:.2f} "
+        lines.append(f"- Paper: role query r_1 puts {_n(_paper('diagnostics', 'target_attn'))} of its mass on the "
+                     f"target. Kit V0: {ta[0]:.2f} "
                      f"[{ta[2]:.2f}, {ta[3]:.2f}] n={ta[4]}"
                      + (" -- **well below the paper's**; at lite scale the role query has not learned to single out "
                         "the target." if ta[0] == ta[0] and ta[0] < 0.5 else "."))
     if len(ro) and (ro["variant"] == "V0").any():
         pf, qf, n, scope = failure_split(ro, "V0")
         if n:
-            lines.append(f"- Paper: OA-WAM's failures are mostly the policy's (3.4% perception vs 7.2% policy). Kit "
+            lines.append(f"- Paper: OA-WAM's failures are mostly the policy's "
+                         f"({_n(_paper('diagnostics', 'perception_failure_pct'))}% perception vs "
+                         f"{_n(_paper('diagnostics', 'policy_failure_pct'))}% policy). Kit "
                          f"V0 ({scope}, n={n}): {pf:.1f}% perception vs {qf:.1f}% policy"
                          + (", the same direction." if qf >= pf else ", **the opposite direction**.")
                          + " The kit's masks come from the simulator's segmentation, so a lost target is an "

@@ -6,14 +6,37 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from oawam_lite.evaluate import DIAG_COLUMNS, ROLLOUT_COLUMNS, ROLLOUT_EXTRA, SWAP_COLUMNS, append_rows, attn_columns
+from oawam_lite.evaluate import (
+    DIAG_COLUMNS,
+    ROLLOUT_COLUMNS,
+    ROLLOUT_EXTRA,
+    SWAP_COLUMNS,
+    append_rows,
+    attn_columns,
+    swap_cosine,
+)
 from oawam_lite.tables import (
     AXES,
+    SWAP_MOVE_FLOOR_M,
+    Z95,
     Rate,
+    betainc_reg,
     load_results,
+    mean_ci,
     mean_of_rates,
     mean_rate_ci,
+    paper_vs_interval,
     pattern_sentence,
+    swap_moved,
+    t_cdf,
+    t_quantile,
+    table1,
+    table2,
+    table_a1,
+    table_a2,
+    table_a3,
+    table_a4,
+    table_diagnostics,
     wilson,
     write_tables,
 )
@@ -95,7 +118,9 @@ def test_write_tables_from_synthetic_csvs(results, tmp_path):
     t1 = (out / "tables/table1_libero.md").read_text()
     assert f"80.0 [{100 * wilson(8, 10)[0]:.1f}, {100 * wilson(8, 10)[1]:.1f}] n=10" in t1
     assert "reported in oa-wam.tex, not measured here" in t1 and "98.9" in t1  # the paper's number, labelled
-    assert "is far below" in t1  # 80% vs the paper's 99.0 on libero_object, upper bound < 99%
+    # 80% vs the paper's 99.0 on libero_object: the kit's upper bound is below 99%, so the paper's number lies
+    # *above* the kit's interval (this line used to assert the old, inverted "is far below")
+    assert "**lies above** the kit's interval" in t1 and "is far below" not in t1
     t2 = (out / "tables/table2_perturbations.md").read_text()
     geo = mean_of_rates([Rate(6, 20), Rate(10, 20), Rate(14, 20)])
     assert str(geo) in t2 and str(geo).startswith("50.0 [")
@@ -155,3 +180,232 @@ def test_axes_are_the_papers_seven():
     assert all(a in cols for a in AXES) and len(AXES) == 7
     assert np.isclose(paper_table("libero_plus").set_index("method").loc["OA-WAM", ["camera", "robot", "layout"]]
                       .mean(), 84.3, atol=0.06)
+
+
+# ---- Student's t for means of per-episode values --------------------------------------------------------------
+def test_t_quantile_known_values():
+    for df, q in ((1, 12.706), (2, 4.303), (4, 2.776), (9, 2.262), (30, 2.042)):  # textbook t_{0.975, df}
+        assert t_quantile(0.975, df) == pytest.approx(q, abs=1e-3)
+    assert t_quantile(0.995, 4) == pytest.approx(4.604, abs=1e-3)
+    assert t_quantile(0.95, 10) == pytest.approx(1.812, abs=1e-3)
+    assert t_quantile(0.025, 4) == pytest.approx(-t_quantile(0.975, 4))  # symmetric
+    assert t_quantile(0.5, 3) == 0.0
+    assert t_quantile(0.975, 1e7) == pytest.approx(Z95, abs=1e-5)  # tends to the normal quantile
+    for df in (1, 3.5, 20):
+        for p in (0.6, 0.9, 0.99):
+            assert t_cdf(t_quantile(p, df), df) == pytest.approx(p, abs=1e-10)
+    assert betainc_reg(2, 3, 0.4) == pytest.approx(0.5248, abs=1e-12)  # 1 - (1-x)^3 (1 + 3x): closed form
+    with pytest.raises(ValueError):
+        t_quantile(1.0, 3)
+    with pytest.raises(ValueError):
+        t_quantile(0.9, 0)
+
+
+def test_t_quantile_matches_scipy_where_installed():
+    stats = pytest.importorskip("scipy.stats")
+    for df in (1, 2, 3, 5, 8, 13, 50, 0.7):
+        for p in (0.51, 0.75, 0.9, 0.975, 0.999):
+            assert t_quantile(p, df) == pytest.approx(float(stats.t.ppf(p, df)), rel=1e-9)
+
+
+def test_mean_ci_uses_student_t_not_1_96():
+    x = [0.1, 0.3, 0.2, 0.5, 0.4]
+    mean, sd, lo, hi, n = mean_ci(x)
+    assert n == 5 and mean == pytest.approx(0.3)
+    assert hi - mean == pytest.approx(2.776445 * sd / math.sqrt(5), rel=1e-6)  # t_{0.975, 4}, not 1.96
+    mean, sd, lo, hi, n = mean_ci([0.6, 0.8])
+    assert hi - lo == pytest.approx(2 * 12.7062 * sd / math.sqrt(2), rel=1e-4)  # n = 2: t_{0.975, 1}
+    assert math.isnan(mean_ci([0.5])[2]) and mean_ci([])[4] == 0
+    # success rates keep their Wilson interval
+    r = Rate(7, 10)
+    assert (r.lo, r.hi) == wilson(7, 10)
+
+
+# ---- swap binding: only episodes the swap moved count -----------------------------------------------------------
+def _swap_rows(variant, residuals, cosines, intervention="address"):
+    return [dict(checkpoint=f"ck/{variant}", variant=variant, preset="debug", suite="libero_object", task=0, seed=0,
+                 episode=e, init_state=e, target_slot=1, swap_slot=2, target_name="a", swap_name="b",
+                 intervention=intervention, horizon=48, cosine=c, residual_norm=rn, disp_norm=0.2)
+            for e, (rn, c) in enumerate(zip(residuals, cosines, strict=True))]
+
+
+def test_swap_floor_is_1_cm_in_the_units_of_residual_norm():
+    assert SWAP_MOVE_FLOOR_M == 0.01
+    # evaluate.swap_cosine's residual norm: a 2 cm shift of the whole swapped path gives 0.02 (metres)
+    orig = np.zeros((6, 3))
+    _, rn, _ = swap_cosine(orig, orig + [0.02, 0.0, 0.0], np.zeros(3), np.array([0.2, 0.0, 0.0]))
+    assert rn == pytest.approx(0.02)
+    d = pd.DataFrame({"residual_norm": [rn, 0.005, 0.01, float("nan")]})
+    assert swap_moved(d).tolist() == [True, False, False, False]  # strictly above the floor; NaN did not move
+
+
+def _render(res):
+    """The kit's tables from the result folder `res` (no plots)."""
+    R = load_results(res)
+    (ro, n_ro), (sw, n_sw), (dg, n_dg) = R["rollouts"], R["swap"], R["diag"]
+    j = ", ".join
+    return {"t1": table1(ro, n_ro, res), "t2": table2(ro, n_ro, res), "a1": table_a1(ro, sw, [j(n_ro), j(n_sw)], res),
+            "a2": table_a2(sw, n_sw, res), "a3": table_a3(ro, n_ro, res), "a4": table_a4(ro, dg, n_ro, n_dg, res),
+            "diag": table_diagnostics(ro, dg, sw, [j(n_ro), j(n_dg), j(n_sw)], res)}
+
+
+def test_swap_binding_counts_only_moved_episodes(tmp_path):
+    res = tmp_path / "r"
+    # V0: two episodes moved (2-3 cm), two barely (< 1 cm) with cosines that must not count
+    sw = _swap_rows("V0", [0.02, 0.03, 0.004, 0.009], [0.8, 0.9, -0.9, -0.7])
+    # V1: the arm never reacts (sub-mm residuals), yet its raw cosines are high: it must get no cosine
+    sw += _swap_rows("V1", [3e-4, 5e-5, 2e-4], [0.95, 0.94, 0.93])
+    append_rows(res / "swap_binding.csv", sw, SWAP_COLUMNS)
+    append_rows(res / "eval.csv", _rollouts("V0", "none", 3, 4) + _rollouts("V1", "none", 1, 4), COLS)
+    out = _render(res)
+    a2 = out["a2"]
+    v0 = next(line for line in a2.splitlines() if "| V0 |" in line)
+    v1 = next(line for line in a2.splitlines() if "| V1 |" in line)
+    assert "0.85 +- 0.07" in v0 and "n=2" in v0  # mean of 0.8, 0.9 only
+    assert str(Rate(2, 4)) in v0  # 2 of 4 episodes moved, with its Wilson interval
+    assert "did not move" in v1 and "0/3" in v1 and str(Rate(0, 3)) in v1
+    assert "0.9" not in v1.split("|")[3]  # no cosine in V1's swap_binding cell
+    # the pattern sentence does not score a variant that did not react
+    claim = next(line for line in a2.splitlines() if "binds far more than OA-WAM (V1" in line)
+    assert "cannot be compared here" in claim and "V1 (0/3 episodes moved > 1 cm)" in claim
+    assert "0.85 over the 2/4 episodes that moved" in claim and "shows it" not in claim
+    a1 = out["a1"]
+    assert "(moved 2/4)" in next(line for line in a1.splitlines() if line.startswith("| V0 |"))
+    assert "did not move" in next(line for line in a1.splitlines() if line.startswith("| V1 |"))
+    assert "V0 above V1 on swap binding" in a1 and "the kit shows it" not in a1
+    diag = out["diag"]
+    assert "(moved 2/4)" in next(line for line in diag.splitlines() if line.startswith("| V0 |"))
+    row = next(line for line in diag.splitlines() if line.startswith("| V1 |"))
+    assert "did not move" in row and "0.94" not in row
+
+
+def test_a2_says_when_v0_did_not_move(tmp_path):
+    res = tmp_path / "r"
+    append_rows(res / "swap_binding.csv", _swap_rows("V0", [1e-4, 2e-4], [0.1, 0.2])
+                + _swap_rows("V1", [0.05, 0.04], [0.3, 0.1]), SWAP_COLUMNS)
+    a2 = _render(res)["a2"]
+    assert "The kit's V0 did not move under the swap (0/2 episodes moved more than 1 cm)" in a2
+    assert "well below the paper's" not in a2  # no cosine of V0 is quoted
+    claim = next(line for line in a2.splitlines() if "binds far more than OA-WAM (V1" in line)
+    assert "V0 (0/2 episodes moved > 1 cm)" in claim and "V1: 0.20 over the 2/2 episodes that moved" in claim
+
+
+# ---- permutation KL / action L2: zero by construction -----------------------------------------------------------
+def _diag_rows(variant, perm_kl, action_l2, n=3):
+    return [dict({c: 0.1 for c in attn_columns(4)}, checkpoint=f"ck/{variant}", variant=variant, preset="debug",
+                 suite="libero_object", task=0, axis="none", level=0, seed=0, episode=e, queries=3, target_attn=0.4,
+                 perm_kl=perm_kl, action_l2=action_l2, insertion_drift=0.03 + 0.01 * e) for e in range(n)]
+
+
+def test_perm_kl_and_action_l2_are_noted_as_zero_by_construction(tmp_path):
+    res = tmp_path / "r"
+    append_rows(res / "diagnostics.csv", _diag_rows("V0", 0.0, 0.0) + _diag_rows("no-compose", 1e-7, 0.0),
+                DIAG_COLUMNS + attn_columns(4))
+    append_rows(res / "eval.csv", _rollouts("V0", "layout", 3, 4) + _rollouts("no-compose", "layout", 1, 4), COLS)
+    out = _render(res)
+    diag = out["diag"]
+    assert "| perm_kl \u2020 | action_l2_m \u2020 |" in diag
+    assert "\u2020 Permutation KL and action L2: **zero by construction, not a finding.**" in diag
+    assert "Not zero here" not in diag
+    a4 = out["a4"]
+    assert "perm_kl \u2020" in a4 and "zero by construction" in a4
+    kl = next(line for line in a4.splitlines() if "lowers permutation KL" in line)
+    assert "cannot be checked here" in kl and "0 by construction" in kl
+    assert "does not show" not in kl and "points the same way" not in kl
+    drift = next(line for line in a4.splitlines() if "lowers insertion drift" in line)
+    assert "cannot be checked" not in drift  # insertion drift is a real measurement: still compared
+
+
+def test_non_zero_perm_kl_is_flagged_not_reported(tmp_path):
+    res = tmp_path / "r"
+    append_rows(res / "diagnostics.csv", _diag_rows("V0", 0.02, 0.0) + _diag_rows("no-compose", 0.0, 0.0),
+                DIAG_COLUMNS + attn_columns(4))
+    out = _render(res)
+    assert "**Not zero here: V0 perm_kl up to 0.02.**" in out["diag"]
+    assert "V0 action_l2" not in out["diag"]
+    kl = next(line for line in out["a4"].splitlines() if "lowers permutation KL" in line)
+    assert "by construction" not in kl  # a non-zero value is compared (and flagged in the note)
+
+
+# ---- Table 1: the paper's number against the kit's interval, both ways ------------------------------------------
+def test_paper_vs_interval_reads_the_right_way_in_both_directions(tmp_path):
+    assert paper_vs_interval(99.0, Rate(8, 10)).startswith("**lies above**")  # kit 80% [49, 94]: paper above
+    assert paper_vs_interval(95.9, Rate(100, 100)).startswith("**lies below**")  # kit [96.3, 100]: paper below
+    assert paper_vs_interval(70.0, Rate(7, 10)) == "lies inside the kit's interval"
+    res = tmp_path / "r"
+    append_rows(res / "eval.csv", _rollouts("V0", "none", 8, 10)
+                + _rollouts("V0", "none", 100, 100, suite="libero_10"), COLS)
+    t1 = _render(res)["t1"]
+    obj = next(line for line in t1.splitlines() if line.startswith("- libero_object:"))
+    lon = next(line for line in t1.splitlines() if line.startswith("- libero_10:"))
+    assert "the paper reports 99.0%" in obj and "**lies above** the kit's interval" in obj
+    assert "this gap is expected" in obj  # the explanation of a shortfall goes with the shortfall only
+    assert "the paper reports 95.9%" in lon and "**lies below** the kit's interval" in lon
+    assert "does better than the paper reports" in lon and "this gap is expected" not in lon
+
+
+# ---- the paper's numbers in pattern sentences come from its CSVs ------------------------------------------------
+def test_pattern_sentences_read_the_papers_numbers_from_its_csvs(tmp_path, monkeypatch):
+    from oawam_lite.paper import paper_table
+
+    changes = {  # table: [(row name column value, column, new value)]; the new values appear nowhere else
+        "libero_plus": [("OA-WAM", "avg", 81.7), ("OA-WAM", "geo_avg", 86.2), ("OA-WAM", "noise", 71.3),
+                        ("OA-WAM", "light", 94.2), ("pi0.5", "geo_avg", 78.8)],
+        "libero_simpler": [("OA-WAM", "libero_avg", 96.4), ("OA-WAM", "libero_object", 98.1)],
+        "ablation_oa": [("V0 (full OA-WAM)", "lp_camera", 81.9), ("V1 (mask off; hook on)", "swap_binding", 0.23)],
+        "swap_binding": [("OA-WAM (full)", "swap_binding", 0.77), ("OA-WAM (V1; mask off)", "swap_binding", 0.29),
+                         ("OA-WAM (mean pool head)", "swap_binding", 0.28), ("WorldVLA", "swap_binding", 0.11)],
+        "ablation_world_head": [("with world (ours)", "libero", 96.9), ("action only", "lp_camera", 72.1)],
+        "ablation_compose": [("full (ours)", "perm_kl", 0.03), ("none", "insertion_drift", 0.17),
+                             ("full (ours)", "lp_layout", 83.3)],
+        "diagnostics": [("OA-WAM", "target_attn", 0.71), ("OA-WAM", "perception_failure_pct", 4.4),
+                        ("OA-WAM", "policy_failure_pct", 8.8)],
+    }
+    paper_dir = tmp_path / "paper_tables"
+    paper_dir.mkdir()
+    for name in ("libero_plus", "libero_simpler", "ablation_oa", "swap_binding", "ablation_world_head",
+                 "ablation_compose", "diagnostics"):
+        df = paper_table(name)
+        key = "method" if "method" in df.columns else df.columns[0]
+        for row, col, val in changes.get(name, []):
+            assert (df[key] == row).sum() == 1, (name, row)
+            df.loc[df[key] == row, col] = val
+        df.to_csv(paper_dir / f"{name}.csv", index=False)
+    monkeypatch.setattr("oawam_lite.paper.paper_tables_dir", lambda: paper_dir)
+
+    res = tmp_path / "r"
+    rows = _rollouts("V0", "none", 8, 10) + _rollouts("holistic", "none", 7, 10) + _rollouts("no-world", "none", 6, 10)
+    for v in ("V0", "holistic"):
+        rows += _rollouts(v, "camera", 5, 10) + _rollouts(v, "robot", 5, 10) + _rollouts(v, "layout", 5, 10)
+    rows += _rollouts("V0", "light", 8, 10) + _rollouts("V0", "noise", 2, 10, lost_every=2)
+    rows += _rollouts("V1", "camera", 3, 10) + _rollouts("V2", "camera", 2, 10) + _rollouts("V3", "camera", 4, 10)
+    rows += _rollouts("no-world", "camera", 3, 10) + _rollouts("no-compose", "layout", 4, 10)
+    append_rows(res / "eval.csv", rows, COLS)
+    sw = []
+    for v, c in (("V0", 0.6), ("V1", 0.2), ("V2", 0.1), ("V3", 0.3), ("mean-pool", 0.1), ("holistic", 0.0)):
+        sw += _swap_rows(v, [0.02, 0.03, 0.04], [c, c + 0.05, c + 0.1])
+    append_rows(res / "swap_binding.csv", sw, SWAP_COLUMNS)
+    append_rows(res / "diagnostics.csv", _diag_rows("V0", 0.0, 0.0) + _diag_rows("no-compose", 0.0, 0.0),
+                DIAG_COLUMNS + attn_columns(4))
+    out = _render(res)
+    pattern = {k: v.split("## Pattern check", 1)[1] for k, v in out.items()}
+    expect = {
+        "t1": ["the paper reports 98.1% for OA-WAM"],
+        "t2": ["(LP avg 81.7 vs LIBERO 96.4)", "the paper's drop (14.7 points)", "(Geo Avg 86.2 vs <= 78.8 for every",
+               "(71.3 vs light 94.2)"],
+        "a1": ["V0 above V1 on LP camera (81.9 vs 67.2)", "V0 above V1 on swap binding (0.87 vs 0.23)",
+               "V1 above V2 on swap binding (0.23 vs 0.06)"],
+        "a2": ["(0.77 vs 0.29)", "(0.77 vs 0.28)", "(0.77 vs <= 0.11 for every holistic method)"],
+        "a3": ["in distribution (96.9 vs 95.6)", "on LP camera (80.5 vs 72.1)"],
+        "a4": ["permutation KL (0.03 vs 0.21)", "insertion drift (0.05 vs 0.17)", "LP layout (83.3 vs 78.5)"],
+        "diag": ["puts 0.71 of its mass", "(4.4% perception vs 8.8% policy)"],
+    }
+    for k, needles in expect.items():
+        for needle in needles:
+            assert needle in pattern[k], (k, needle, out[k])
+    stale = {"t2": ["83.9 vs", "vs LIBERO 97.8", "84.3 vs", "<= 79.5", "(75.6", "light 96.5", "15 points"],
+             "a2": ["(0.87 vs", "vs 0.19", "<= 0.09"], "a3": ["(97.8 vs", "vs 73.4"],
+             "a4": ["(0.04 vs", "vs 0.19)", "(82.8 vs"], "diag": ["0.81 of", "3.4% perception", "7.2% policy"]}
+    for k, olds in stale.items():
+        for old in olds:
+            assert old not in pattern[k], (k, old)

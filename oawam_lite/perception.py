@@ -28,7 +28,8 @@ object sorted by name; padding slots after them are flagged (valid False, role 2
 Bad input (each tested): more objects than N_max -> the target, reference and other named objects are
 kept and the distractors farthest from the target (at t=0) are dropped with a warning; a ValueError if
 named objects alone exceed N_max. A named object with an empty mask -> kept valid with visible=0, a zero
-feature and a zero shape. An instruction naming an object not in the scene -> LanguageError. NaN in a pose
+feature and a zero shape. A phrase naming no object in the scene gets the unknown label with a warning; an instruction
+in which no phrase grounds -> LanguageError. NaN in a pose
 or the state -> ValueError naming the object. Images or masks of the wrong size -> ValueError naming the key.
 """
 

@@ -154,10 +154,14 @@ def test_bad_input_errors(setup):
     cfg = setup[0]
     ep = fake_episode(cfg, 2, seed=4, n_objects=2)  # ketchup and basket only
     per = _per(setup)
-    with pytest.raises(LanguageError, match="milk"):
+    # a phrase naming nothing in the scene is labelled unknown with a warning, and the episode runs
+    # (the language perturbation axis must never kill an evaluation job)
+    with pytest.warns(UserWarning, match="milk"):
         per.reset(ep["obs"][0], bddl=ep["bddl"], instruction="pick up the milk and place it in the basket")
-    with pytest.raises(LanguageError, match="banana"):
+    with pytest.warns(UserWarning, match="banana"):
         per.reset(ep["obs"][0], bddl=ep["bddl"], instruction="pick up the banana and place it in the basket")
+    with pytest.raises(LanguageError):  # an instruction in which nothing grounds is still an error
+        per.reset(ep["obs"][0], bddl=ep["bddl"], instruction="do something")
     bad = copy.deepcopy(ep["obs"][0])
     bad["object_poses"]["ketchup_1"][0] = np.nan
     with pytest.raises(ValueError, match="ketchup_1"):

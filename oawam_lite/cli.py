@@ -62,7 +62,7 @@ def _cmd_eval(a: argparse.Namespace) -> None:
 
     evaluate(Path(a.checkpoint), suite=a.suite, axis=a.axis, levels=_ints(a.levels), episodes=a.episodes,
              seeds=_ints(a.seeds) or [0], tasks=_ints(a.tasks), workers=a.workers, out_csv=Path(a.out),
-             video=a.video)
+             video=a.video, init_from=a.init_from)
 
 
 def _cmd_tables(a: argparse.Namespace) -> None:
@@ -142,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=1)
     s.add_argument("--out", default="data/results/eval.csv")
     s.add_argument("--video", default=None, help="write one rollout video (gif/mp4) here")
+    s.add_argument("--init-from", default="fixed", choices=("fixed", "demos"),
+                   help="fixed: LIBERO's fixed init states; demos: the training demos' initial states (overfit check)")
     s.set_defaults(fn=_cmd_eval)
 
     s = sub.add_parser("tables", help="result CSVs -> tables and plots next to the paper's")

@@ -319,12 +319,15 @@ def _run_job(job: dict) -> list[dict]:
         for i, (seed, ep) in enumerate(job["episodes"]):
             s = episode_seed(seed, job["suite"], job["task"], job["axis"], job["level"], ep)
             t0 = time.time()
-            r = run_episode(env, policy, job["suite"], job["task"], ep % job["n_init"], s, job["max_steps"],
+            starts = job.get("starts")
+            init = starts[ep % job["n_init"]] if starts is not None else ep % job["n_init"]
+            r = run_episode(env, policy, job["suite"], job["task"], init, s, job["max_steps"],
                             record=bool(job.get("video")) and i == 0)
             if r.get("frames"):
                 save_video(r["frames"], job["video"])
             rows.append(dict(checkpoint=job["checkpoint_name"], variant=policy.variant, suite=job["suite"],
-                             task=job["task"], axis=job["axis"], level=job["level"], seed=seed, episode=ep,
+                             task=job["task"], axis=job.get("row_axis", job["axis"]), level=job["level"],
+                             seed=seed, episode=ep,
                              success=r["success"], steps=r["steps"], preset=policy.cfg.name,
                              init_state=ep % job["n_init"], target_lost=r["target_lost"],
                              target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2),
@@ -332,6 +335,24 @@ def _run_job(job: dict) -> list[dict]:
     finally:
         env.close()
     return rows
+
+
+def demo_init_states(preset: str, suite: str, task: int) -> list:
+    """The recorded initial MuJoCo states (flat arrays) of the preset's demonstrations of `task`, in demo
+    order: the states a policy trained on those demos has seen (the overfit check)."""
+    import h5py
+
+    from .paths import demos_dir
+    from .sim.env import resolve_task
+
+    _, name = resolve_task(suite, task)
+    path = demos_dir(preset, suite) / f"{name}_demo.hdf5"
+    if not path.exists():
+        raise FileNotFoundError(f"init_from='demos': no demonstrations of task {task} at '{path}' "
+                                f"(oawam demos --preset {preset} --suite {suite})")
+    with h5py.File(path, "r") as f:
+        keys = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[-1]))
+        return [np.asarray(f["data"][k].attrs["init_state"], dtype=np.float64) for k in keys]
 
 
 def _done_episodes(out_csv: Path | str, sha: str) -> set[tuple]:
@@ -443,7 +464,7 @@ def _check_run(meta: dict, suite: str, episodes: int, tasks) -> list[int]:
 def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: list[int] | None = None,
              episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
              out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
-             max_steps: int | None = None):
+             max_steps: int | None = None, init_from: str = "fixed"):
     """Closed-loop rollouts of `checkpoint` on `suite`; appends one row per episode to `out_csv`.
 
     For each task (default: the first `cfg.tasks_per_suite` tasks of the suite, those the preset trains on),
@@ -451,7 +472,14 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     episodes 0..episodes-1 start from LIBERO's fixed init states 0..episodes-1 (mod 50) and run until the
     env's success check or the suite's step limit (`config.SUITE_MAX_STEPS`, or `max_steps`).
     Returns the new rows as a DataFrame (also appended to `out_csv`, written as each cell finishes).
+    `init_from="demos"` (the overfit check of docs/training.md) starts episode e instead from the recorded
+    initial MuJoCo state of training demonstration e of the task (the preset's demo file); its rows carry
+    axis `demo_init` so that no table mixes them with the LIBERO protocol's rows.
     """
+    if init_from not in ("fixed", "demos"):
+        raise ValueError(f"init_from must be 'fixed' (LIBERO's init states) or 'demos', got '{init_from}'")
+    if init_from == "demos" and axis != "none":
+        raise ValueError("init_from='demos' runs unperturbed episodes only (axis 'none')")
     import pandas as pd
 
     from .checkpoint import read_meta, resolve
@@ -467,13 +495,15 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     limit = int(max_steps or SUITE_MAX_STEPS[suite])
     name = _checkpoint_name(folder)
     sha = meta.get("weights_sha256", "")
+    row_axis = "demo_init" if init_from == "demos" else axis
     done = _done_episodes(out_csv, sha)
     jobs, n_todo = [], 0
     for t in tasks:
-        n_init = len(fixed_init_states(suite, t))
+        starts = demo_init_states(meta["preset"], suite, t) if init_from == "demos" else None
+        n_init = len(starts) if starts is not None else len(fixed_init_states(suite, t))
         for lv in levels:
             for s in seeds:  # a perturbed env is built per (level, seed): apply() happens once, before reset
-                eps = [(s, e) for e in range(episodes) if (suite, t, axis, lv, s, e) not in done]
+                eps = [(s, e) for e in range(episodes) if (suite, t, row_axis, lv, s, e) not in done]
                 if not eps:
                     continue
                 n_todo += len(eps)
@@ -481,7 +511,8 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
                 for part in _split(eps, n_parts):
                     jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite,
                                      task=t, axis=axis, level=lv, seed=s, episodes=part, n_init=n_init,
-                                     max_steps=limit, video=None, weights_sha256=sha))
+                                     max_steps=limit, video=None, weights_sha256=sha, starts=starts,
+                                     row_axis=row_axis))
     n_all = len(tasks) * len(levels) * len(seeds) * episodes
     if n_todo < n_all:
         print(f"[eval] {n_all - n_todo} of {n_all} episodes of these weights are already in {out_csv}: "

@@ -762,8 +762,8 @@ def failure_split(ro: pd.DataFrame, v: str) -> tuple[float, float, int, str]:
     any, else the in-distribution ones."""
     d = ro[ro["variant"].astype(str) == v]
     scope = "perturbed"
-    if (d["axis"] != "none").any():
-        d = d[d["axis"] != "none"]
+    if d["axis"].isin(AXES).any():  # the paper's axes only (not e.g. the overfit check's demo_init rows)
+        d = d[d["axis"].isin(AXES)]
     else:
         scope = "in-distribution"
     if not len(d):

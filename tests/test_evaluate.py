@@ -125,3 +125,25 @@ def test_swap_binding_end_to_end(debug_checkpoint, tmp_path):
     assert list(tr.columns) == list(TRAJ_COLUMNS)
     assert (tr["condition"] == "orig").sum() == (tr["condition"] == "swap").sum() == 7  # t = 0..horizon
     assert set(tr["condition"]) == {"orig", "swap", "target", "swap_object"}
+
+
+def test_demo_init_states_read_in_demo_order_and_missing_file_is_named(tmp_path, monkeypatch):
+    """The overfit check starts episodes from the training demos' recorded initial states, demo 0, 1, 2, ..."""
+    import h5py
+
+    from oawam_lite.evaluate import demo_init_states, evaluate
+    from oawam_lite.sim.env import resolve_task
+
+    monkeypatch.setenv("OAWAM_DATA", str(tmp_path))
+    _, name = resolve_task("libero_object", 0)
+    with pytest.raises(FileNotFoundError, match="no demonstrations of task 0"):
+        demo_init_states("debug", "libero_object", 0)
+    folder = tmp_path / "demos" / "debug" / "libero_object"
+    folder.mkdir(parents=True)
+    with h5py.File(folder / f"{name}_demo.hdf5", "w") as f:
+        for i in (0, 1, 2, 10):  # demo_10 must come after demo_2
+            f.create_group(f"data/demo_{i}").attrs["init_state"] = np.full(5, float(i))
+    got = demo_init_states("debug", "libero_object", 0)
+    assert [float(s[0]) for s in got] == [0.0, 1.0, 2.0, 10.0] and got[0].dtype == np.float64
+    with pytest.raises(ValueError, match="init_from must be"):
+        evaluate(tmp_path / "nowhere", "libero_object", init_from="train")

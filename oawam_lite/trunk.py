@@ -8,8 +8,13 @@ names match `transformers`' `ChameleonModel` (`embed_tokens`, `layers.i.self_att
 - OA key mask (Eq. 3): the key path reads the residual row with every coordinate >= `width` zeroed
   *before* the attention RMSNorm (masking after the norm would leak content through the RMS scale);
   queries and values read the full row. `width` is cfg.addr_dim, or larger during the Stage-0 anneal.
-- Address reset (App. C "Address-stream reset hook"): the input embedding's slot rows and the output
-  of every block get their first addr_dim coordinates overwritten by the cached, detached address.
+- Address slice at the input: the slot rows of the input embedding always get their first addr_dim
+  coordinates overwritten by the cached, detached address, in every slot variant, so that with the key
+  mask on the first layer's slot keys read the address alone. Paper App. I on V3: "the address subvector
+  is allowed to drift through the residual stream after layer 0", the OA constraint "is enforced only at
+  the first layer". This write is part of the slot input (identical in V0-V3), not a switch.
+- Address reset (App. C "Address-stream reset hook", cfg.reset_hook): the output of every block gets
+  the same overwrite, so deeper layers' keys read the address too; off in V2 and V3.
 - Optional SE(3) relative-geometry bias (App. C): a small MLP per layer maps the 6-d relative transform
   of two slots of the same frame (translation + axis-angle) to one logit bias per head.
 Switches: cfg.key_mask, cfg.reset_hook, cfg.se3_bias (V0-V3 of A1 via `config.variant`).
@@ -179,7 +184,9 @@ class Trunk(nn.Module):
         slot_mask (B, L) bool slot rows; addr_rows (B, L, addr_dim) cached addresses at slot rows (any
         value elsewhere; detached here); geometry (B, T, S, S, 6) relative SE(3) of slot pairs per frame.
         Returns hidden (B, L, D) after the final norm; with return_internals also a dict of per-layer
-        `keys` (B, nh, L, hd) and residual `states` (B, L, D) after each block (and its reset)."""
+        `keys` (B, nh, L, hd) and residual `states` (B, L, D) after each block (and its reset).
+        Whenever slot rows are given, their input address slice is set to addr_rows (every variant);
+        cfg.reset_hook adds the same write after every block."""
         cfg, x = self.cfg, inputs_embeds
         B, L, D = x.shape
         a = cfg.addr_dim
@@ -198,12 +205,14 @@ class Trunk(nn.Module):
                     raise ValueError(f"trunk: mask_width must be in [{a}, {D}], got {mask_width}")
                 if w < D:  # (B, L, D): keep everything except coordinates >= w of slot rows
                     key_keep = (~(slot_mask[..., None] & (coord >= w))).to(x.dtype)
+            if addr_rows is None:
+                raise ValueError("trunk: slot rows need 'addr_rows' (the cached addresses): the input's address "
+                                 "slice is the address in every variant")
+            addr_slice = slot_mask[..., None] & (coord < a)  # (B, L, D)
+            addr_full = F.pad(addr_rows.detach().to(x.dtype), (0, D - a))  # gradient stop on addresses
+            x = torch.where(addr_slice, addr_full, x)  # the input's address slice: always the frozen address
             if cfg.reset_hook:
-                if addr_rows is None:
-                    raise ValueError("trunk: cfg.reset_hook needs 'addr_rows' (the cached addresses)")
-                reset = slot_mask[..., None] & (coord < a)  # (B, L, D)
-                addr_full = F.pad(addr_rows.detach().to(x.dtype), (0, D - a))  # gradient stop on addresses
-                x = torch.where(reset, addr_full, x)
+                reset = addr_slice  # ... and the per-layer write-back after every block (off in V2, V3)
         flat_idx = None
         if self.geo_bias is not None and geometry is not None and slot_mask is not None:
             T, S = geometry.shape[1], geometry.shape[2]

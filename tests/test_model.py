@@ -78,6 +78,38 @@ def test_addresses_get_gradient_only_through_the_input_embedding():
     assert not torch.allclose(other, out["h_slots"])  # ...while its values do route through the trunk
 
 
+def _slot_keys(m, b):
+    """Each layer's keys (B, nh, L, hd) of one encode, read by forward hooks on the attention modules."""
+    keys = []
+    hooks = [layer.self_attn.register_forward_hook(lambda mod, inp, out: keys.append(out[1]))
+             for layer in m.trunk.layers]
+    try:
+        with torch.no_grad():
+            m.encode(b)
+    finally:
+        for h in hooks:
+            h.remove()
+    return keys
+
+
+@pytest.mark.parametrize("name", ["V0", "V3"])
+def test_slot_keys_read_the_address_at_layer0_in_v3_and_at_every_layer_in_v0(name):
+    """Through the slot encoder: new slot content (slot_raw -> f_cnt -> f_phi, every coordinate of the slot
+    embedding), same addresses. V3 (mask on, hook off) keeps layer-0 slot keys address-only (App. I); V0 every layer."""
+    cfg, m = _model(name)
+    m.eval()
+    b = make_batch(cfg, B=2)
+    b = dict(b, slot_addr=m.compute_addresses(b).detach())
+    b2 = dict(b, slot_raw=b["slot_raw"] + torch.randn_like(b["slot_raw"]))
+    slot = b["token_type"] == TokenType.SLOT
+    moved = [float((ka.transpose(1, 2)[slot] - kc.transpose(1, 2)[slot]).abs().max())
+             for ka, kc in zip(_slot_keys(m, b), _slot_keys(m, b2), strict=True)]
+    if name == "V0":
+        assert max(moved) <= 1e-5, moved
+    else:
+        assert moved[0] <= 1e-5 and moved[1] > 1e-4, moved
+
+
 def test_slot_addr_override_is_used():
     cfg, m = _model()
     m.eval()

@@ -62,6 +62,33 @@ def test_slot_keys_change_with_content_without_mask_v1_and_drift_without_hook_v3
     assert (a["keys"][1].transpose(1, 2)[slot] - c["keys"][1].transpose(1, 2)[slot]).abs().max() > 1e-3
 
 
+def _perturb_rows(x, slot):
+    """Every coordinate of the slot rows moves, as a content change does through f_phi (the slot embedding's
+    first addr_dim coordinates are a function of the content too until the trunk writes the address there)."""
+    x2 = x.clone()
+    x2[slot] += torch.randn_like(x2[slot])
+    return x2
+
+
+@pytest.mark.parametrize("name", ["V0", "V1", "V2", "V3"])
+def test_layer0_keys_follow_the_key_mask_and_deeper_keys_the_hook(name):
+    """Slot-row content changes in every coordinate: with the mask on, layer-0 keys read only the input's address
+    slice, which the trunk sets to the address in every variant (V3 keeps the first layer's OA, App. I); deeper
+    layers' keys stay address-only only with the per-layer hook (V0); without the mask (V1, V2) they move at once."""
+    cfg, trunk, b, x, slot, addr = _setup(name)
+    with torch.no_grad():
+        _, a = _run(trunk, b, x, slot, addr)
+        _, c = _run(trunk, b, _perturb_rows(x, slot), slot, addr)
+    moved = [float((ka.transpose(1, 2)[slot] - kc.transpose(1, 2)[slot]).abs().max())
+             for ka, kc in zip(a["keys"], c["keys"], strict=True)]
+    if not cfg.key_mask:
+        assert moved[0] > 1e-2, moved
+    elif cfg.reset_hook:  # V0: address-only keys at every layer
+        assert max(moved) <= 1e-6, moved
+    else:  # V3: clean at layer 0, the drifted address slice reaches layer 1's keys
+        assert moved[0] <= 1e-6 and moved[1] > 1e-3, moved
+
+
 def test_mask_width_anneal_full_width_is_no_mask():
     cfg, trunk, b, x, slot, addr = _setup("V0")
     x2 = _perturb_content(cfg, x, slot)
@@ -81,10 +108,11 @@ def test_address_reset_after_every_block():
     for s in a["states"]:
         assert torch.equal(s[..., :cfg.addr_dim][slot], addr[slot])
         assert not torch.equal(s[..., :cfg.addr_dim][~slot], addr[~slot])  # non-slot rows untouched
-    cfg, trunk, b, x, slot, addr = _setup("V3")
-    with torch.no_grad():
-        _, a = _run(trunk, b, x, slot, addr)
-    assert not torch.allclose(a["states"][0][..., :cfg.addr_dim][slot], addr[slot])
+    for name in ("V2", "V3"):  # no hook: the address slice drifts after the first block
+        cfg, trunk, b, x, slot, addr = _setup(name)
+        with torch.no_grad():
+            _, a = _run(trunk, b, x, slot, addr)
+        assert not torch.allclose(a["states"][0][..., :cfg.addr_dim][slot], addr[slot])
 
 
 def test_no_gradient_reaches_the_address_through_the_trunk():
@@ -96,6 +124,19 @@ def test_no_gradient_reaches_the_address_through_the_trunk():
     assert addr.grad is None or addr.grad.abs().max() == 0
     assert x.grad[..., :cfg.addr_dim][slot].abs().max() == 0  # the reset also cuts the input's address coords
     assert x.grad[..., cfg.addr_dim:][slot].abs().max() > 0  # content flows
+    for name in ("V1", "V2", "V3"):  # the input's address slice is the cached address in every variant
+        cfg, trunk, b, x, slot, addr = _setup(name)
+        x = x.clone().requires_grad_(True)
+        _run(trunk, b, x, slot, addr)[0].pow(2).sum().backward()
+        assert x.grad[..., :cfg.addr_dim][slot].abs().max() == 0, name
+        assert x.grad[..., cfg.addr_dim:][slot].abs().max() > 0, name
+
+
+def test_slot_rows_need_the_addresses_in_every_variant():
+    for name in ("V0", "V2"):
+        cfg, trunk, b, x, slot, addr = _setup(name)
+        with pytest.raises(ValueError, match="addr_rows"):
+            trunk(x, b["position_ids"], b["attn_mask"], slot, None)
 
 
 def test_relative_se3_geometry():

@@ -18,7 +18,11 @@ file or a flipped bit are all caught on load with a message naming the file.
 
 Loading refuses a checkpoint whose preset or tensor shapes do not match the
 model it is loaded into, and says which (`CheckpointError`, a `ValueError`, so
-the CLI prints it as one line).
+the CLI prints it as one line). `load_model` rebuilds the config from the
+checkpoint's own `meta.json` (`config_from_meta`), not from today's preset, so a
+switch that changes no tensor shape (key_mask, reset_hook, head_pool,
+euler_steps, ...) keeps the value the checkpoint was trained with; where that
+differs from today's preset + variant it warns (`ConfigDriftWarning`).
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import json
 import os
 import subprocess
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -43,6 +48,10 @@ FORMAT_VERSION = 1
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, corrupted, or does not fit the model / config / dataset."""
+
+
+class ConfigDriftWarning(UserWarning):
+    """A checkpoint's recorded config differs from today's preset + variant where it matters at inference."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -292,15 +301,81 @@ def check_data_stats(meta: dict, stats: dict | None, where: str = "") -> None:
                               f"normalization; rebuild the cache or use the matching checkpoint")
 
 
+def _from_json(value: Any, like: Any) -> Any:
+    """A JSON value of meta['config'] back to the Python type of the field's current value `like`."""
+    if isinstance(like, tuple) and isinstance(value, list):
+        return tuple(value)
+    if isinstance(like, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def config_drift(meta: dict, where: str = ""):
+    """(cfg, differences, unknown, unrecorded) of a checkpoint's meta.json.
+
+    cfg: today's preset (meta['preset'], stage meta['stage']) with the variant meta['variant'], then every field
+    recorded in meta['config'] that today's Config knows set to the checkpoint's value. differences: (field,
+    checkpoint value, preset value) for the fields outside `config.TRAINING_FIELDS` where the two differ.
+    unknown: recorded fields today's Config lacks (ignored). unrecorded: fields outside TRAINING_FIELDS that
+    meta['config'] lacks (they keep the preset's value); all of them (`None` in place of the list) when the
+    meta has no config at all. A recorded config that fails today's validation raises CheckpointError.
+    """
+    from .config import TRAINING_FIELDS, Config, get_config, variant
+
+    ref = variant(get_config(meta["preset"], stage=int(meta["stage"])), meta["variant"])
+    stored = meta.get("config")
+    if not isinstance(stored, dict):
+        return ref, [], [], None
+    fields = [f.name for f in dataclasses.fields(Config)]
+    own = set(fields) - {"name", "stage"}  # the preset is checked by name; the stage comes from meta['stage']
+    unknown = sorted(k for k in stored if k not in fields)
+    over = {k: _from_json(v, getattr(ref, k)) for k, v in stored.items() if k in own}
+    try:
+        cfg = dataclasses.replace(ref, **over)
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {where}records a config that today's Config refuses: {e}") from None
+    watched = [k for k in fields if k in own and k not in TRAINING_FIELDS]
+    diffs = [(k, getattr(cfg, k), getattr(ref, k)) for k in watched if getattr(cfg, k) != getattr(ref, k)]
+    unrecorded = [k for k in watched if k not in stored]
+    return cfg, diffs, unknown, unrecorded
+
+
+def config_from_meta(meta: dict, where: str = "", warn: bool = True, stacklevel: int = 2):
+    """The Config a checkpoint was trained with, rebuilt from its meta.json (see `config_drift`).
+
+    With `warn`, one `ConfigDriftWarning` per call lists each field outside `config.TRAINING_FIELDS` where the
+    checkpoint's value (the one used) differs from today's preset + variant, the recorded fields today's Config
+    does not know (ignored), and the fields outside TRAINING_FIELDS the checkpoint did not record (today's
+    preset value used). Training-only fields are taken from the checkpoint silently.
+    """
+    cfg, diffs, unknown, unrecorded = config_drift(meta, where)
+    if warn:
+        parts = []
+        if diffs:
+            parts.append("the checkpoint's values are used where they differ from today's preset + variant: "
+                         + "; ".join(f"{k}: checkpoint {c!r} vs preset {r!r}" for k, c, r in diffs))
+        if unknown:
+            parts.append(f"recorded fields today's Config does not know are ignored: {unknown}")
+        if unrecorded is None:
+            parts.append("meta.json records no config: the model is built from today's preset + variant, "
+                         "which may differ from what it was trained with")
+        elif unrecorded:
+            parts.append(f"fields the checkpoint did not record keep today's preset value: {unrecorded}")
+        if parts:
+            warnings.warn(f"checkpoint {where}(preset '{meta['preset']}', variant '{meta['variant']}'): "
+                          + "; ".join(parts), ConfigDriftWarning, stacklevel=stacklevel)
+    return cfg
+
+
 def load_model(path: Path | str, cfg=None, device: str | torch.device = "cpu"):
-    """(OAWAM model with the checkpoint's weights, meta). The config is rebuilt from the checkpoint's
-    preset and variant unless `cfg` is given (then its preset must match)."""
-    from .config import get_config, variant
+    """(OAWAM model with the checkpoint's weights, meta). The config is rebuilt from the checkpoint's own
+    meta.json (`config_from_meta`: its preset and variant, then its recorded config; warns where that differs
+    from today's preset outside the training-only fields) unless `cfg` is given (then its preset must match)."""
     from .model import OAWAM
 
     meta = read_meta(path)
     if cfg is None:
-        cfg = variant(get_config(meta["preset"], stage=int(meta["stage"])), meta["variant"])
+        cfg = config_from_meta(meta, where=f"'{resolve(path, need_weights=False)}' ", stacklevel=3)
     model = OAWAM(cfg)
     load_into(model, path, cfg)
     return model.to(device).eval(), meta

@@ -241,6 +241,25 @@ VARIANTS: dict[str, dict] = {
 }
 
 
+# Fields that only say how a checkpoint was trained: optimiser and schedule, loss weights and ramps, the
+# Stage-II route and LoRA sizes (LoRA is merged into the saved weights), the seed, how the demonstrations
+# were recorded, and the free-form notes. A checkpoint whose value differs from today's preset is normal
+# after a recipe change: loading it (checkpoint.config_from_meta) takes the checkpoint's value, as for every
+# field, but does not warn. Every other field changes the model or how it acts at inference -- tensor shapes,
+# the OA switches (key_mask, reset_hook, se3_bias), slots, heads (head_pool, role_attention, euler_steps),
+# chunk and history, perception and rendering, which suites and tasks it was trained for -- and a difference
+# there warns. The loss switches use_world / use_compose are not listed: they are what the A3 / A4 variants
+# are, so a checkpoint disagreeing with its own variant's value is worth a warning.
+TRAINING_FIELDS: frozenset[str] = frozenset({
+    "stage",  # rebuilt from meta.json's own 'stage'
+    "steps", "batch_size", "lr", "warmup_frac", "min_lr_frac", "oa_anneal_frac", "betas", "weight_decay",
+    "grad_clip", "ema_decay", "stage2_trunk", "lora_r", "lora_alpha", "lora_dropout", "seed",
+    "flow_draws", "compose_samples", "lambda_world", "lambda_vq", "lambda_compose", "lambda_role",
+    "lambda_pose", "vq_token_weight", "compose_ramp_frac", "role_until_frac",
+    "demos_per_task", "demo_max_steps", "demo_noise", "extra",
+})
+
+
 def _unknown(kind: str, name: str, valid) -> ValueError:
     close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.0)
     hint = f" Did you mean '{close[0]}'?" if close else ""

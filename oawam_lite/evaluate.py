@@ -444,15 +444,17 @@ def _check_axis(axis: str, levels: list[int] | None) -> list[int]:
 
 # ---- the public entry points -------------------------------------------------------------------------------------
 def _check_run(meta: dict, suite: str, episodes: int, tasks) -> list[int]:
-    """Validate a run's suite and episode count; its task ids (default: the preset's first k tasks)."""
-    from .config import SUITES, get_config
+    """Validate a run's suite and episode count; its task ids (default: the first k tasks the checkpoint was
+    trained on, k = its recorded tasks_per_suite)."""
+    from .checkpoint import config_from_meta
+    from .config import SUITES
     from .sim.env import task_names
 
     if suite not in SUITES:
         raise ValueError(f"unknown suite '{suite}'; valid: {list(SUITES)}")
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
-    cfg = get_config(meta["preset"])
+    cfg = config_from_meta(meta, warn=False)  # the policy's load warns about drift
     n_tasks = len(task_names(suite))
     tasks = list(range(min(cfg.tasks_per_suite, n_tasks))) if tasks is None else list(tasks)
     bad = [t for t in tasks if not 0 <= t < n_tasks]
@@ -681,11 +683,10 @@ def diagnostics(checkpoint: Path | str, suite: str = "libero_object", axis: str 
                 out_csv: Path | str = Path("data/results/diagnostics.csv")):
     """App. I diagnostics of `checkpoint`: closed-loop episodes of `horizon` steps; at every model query the
     batch is probed (:func:`probe_batch`); one row per episode (means over its queries) appended to `out_csv`."""
-    from .checkpoint import read_meta, resolve
-    from .config import get_config
+    from .checkpoint import config_from_meta, read_meta, resolve
 
     meta = read_meta(resolve(checkpoint))
-    n_roles = get_config(meta["preset"]).n_roles
+    n_roles = config_from_meta(meta, warn=False).n_roles
     levels = _check_axis(axis, list(levels) if levels is not None else None)
     return _cells(checkpoint, suite, episodes, seeds, tasks, workers, _diag_job, dict(horizon=int(horizon), axis=axis),
                   out_csv, DIAG_COLUMNS + attn_columns(n_roles), "diagnostics", levels=levels)

@@ -243,8 +243,9 @@ def find_vq(checkpoint_path: Path | str, cfg: Config, meta: dict) -> Path:
 
 
 def load_policy(checkpoint_path: Path | str, replan: int | None = None, euler_steps: int | None = None) -> OAWAMPolicy:
-    """The policy of a checkpoint: its model (preset and variant from meta.json), its data statistics, and
-    the preset's perception (the frozen VQ tokenizer it was trained with, see `find_vq`, and the label
+    """The policy of a checkpoint: its model (the config it was trained with, rebuilt from meta.json by
+    `checkpoint.load_model`; a `ConfigDriftWarning` names the fields that differ from today's preset), its
+    data statistics, and the preset's perception (the frozen VQ tokenizer it was trained with, see `find_vq`, and the label
     encoder)."""
     from .checkpoint import load_model
     from .perception import EpisodePerception

@@ -1,13 +1,15 @@
 """Tests of checkpoints: round trip (fp32 and fp16), preset and shape mismatch messages, corrupted and
-truncated files, atomic writes, data-statistics check."""
+truncated files, atomic writes, data-statistics check, the config rebuilt from meta.json."""
 
+import dataclasses
 import json
+import warnings
 
 import pytest
 import torch
 
 from oawam_lite import checkpoint as ckpt
-from oawam_lite.config import get_config, variant
+from oawam_lite.config import TRAINING_FIELDS, Config, get_config, variant
 from oawam_lite.model import OAWAM
 
 META = {"preset": "debug", "variant": "V0", "stage": 1, "step": 3, "data_stats": {"action_p01": [0.1, -0.2]}}
@@ -32,7 +34,8 @@ def test_round_trip_fp32_is_exact(model, saved):
     assert meta["dtype"] == "float32" and meta["git"]["commit"] and len(meta["weights_sha256"]) == 64
     assert meta["shapes"]["lm_head.weight"] == list(model.lm_head.weight.shape)
     assert ckpt.load_train_state(saved) == {"step": 3}
-    loaded, m2 = ckpt.load_model(saved / ckpt.WEIGHTS)  # a file inside the folder is accepted too
+    with pytest.warns(ckpt.ConfigDriftWarning, match="records no config"):  # META has no 'config'
+        loaded, m2 = ckpt.load_model(saved / ckpt.WEIGHTS)  # a file inside the folder is accepted too
     assert not loaded.training and m2 == meta
 
 
@@ -111,3 +114,93 @@ def test_data_statistics_check(saved):
         ckpt.check_data_stats(meta, {"action_p01": [0.1, -0.3]})
     with pytest.raises(ckpt.CheckpointError, match="action_p99 \\(present in only one\\)"):
         ckpt.check_data_stats(meta, {"action_p01": [0.1, -0.2], "action_p99": [1.0]})
+
+
+# ---- the config rebuilt from meta.json -----------------------------------------------------------------
+def _save_with_config(tmp_path, cfg, name="ck", edit=None):
+    """A checkpoint of a model of `cfg` whose meta records `cfg` as training does (`edit` changes the dict)."""
+    torch.manual_seed(0)
+    config = dataclasses.asdict(cfg)
+    if edit:
+        edit(config)
+    meta = dict(META, stage=cfg.stage, config=config)
+    return ckpt.save(tmp_path / name, OAWAM(cfg).state_dict(), meta)
+
+
+def test_inference_switches_come_from_the_checkpoint_and_warn(tmp_path):
+    """key_mask, euler_steps and head_pool change no tensor shape: the checkpoint's values are used, and the
+    warning names each field with both values."""
+    trained = get_config("debug", stage=1, key_mask=False, euler_steps=2, head_pool="mean")
+    folder = _save_with_config(tmp_path, trained)
+    with pytest.warns(ckpt.ConfigDriftWarning) as rec:
+        model, _ = ckpt.load_model(folder)
+    assert len(rec) == 1  # one warning per load
+    msg = str(rec[0].message)
+    assert (model.cfg.key_mask, model.cfg.euler_steps, model.cfg.head_pool) == (False, 2, "mean")
+    assert model.trunk.cfg.key_mask is False and model.cfg == trained
+    for part in ("key_mask: checkpoint False vs preset True", "euler_steps: checkpoint 2 vs preset 4",
+                 "head_pool: checkpoint 'mean' vs preset 'role'", str(folder)):
+        assert part in msg, msg
+    assert "steps:" not in msg.replace("euler_steps:", "")
+
+
+def test_training_only_differences_are_used_silently(tmp_path):
+    trained = get_config("debug", stage=2, steps=(1, 2, 3), lr=(1e-3, 1e-3, 1e-3), flow_draws=8, compose_samples=2,
+                         demo_noise=0.1, demos_per_task=7, batch_size=3, stage2_trunk="full", seed=5)
+    folder = _save_with_config(tmp_path, trained)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model, _ = ckpt.load_model(folder)
+    assert model.cfg == trained and model.cfg.steps == (1, 2, 3) and isinstance(model.cfg.lr, tuple)
+
+
+def test_old_meta_without_config_loads_with_the_preset(saved):
+    with pytest.warns(ckpt.ConfigDriftWarning, match="records no config: the model is built from today's preset"):
+        model, meta = ckpt.load_model(saved)
+    assert "config" not in meta and model.cfg == variant(get_config("debug", stage=1), "V0")
+
+
+def test_unknown_and_unrecorded_fields(tmp_path):
+    def edit(c):
+        c["retired_switch"] = 3  # a field today's Config no longer has
+        del c["euler_steps"]  # an inference field an old meta did not record
+        del c["flow_draws"], c["stage2_trunk"]  # training-only fields an old meta did not record
+
+    folder = _save_with_config(tmp_path, get_config("debug", stage=1), edit=edit)
+    with pytest.warns(ckpt.ConfigDriftWarning) as rec:
+        model, _ = ckpt.load_model(folder)
+    msg = str(rec[0].message)
+    assert "does not know are ignored: ['retired_switch']" in msg
+    assert "did not record keep today's preset value: ['euler_steps']" in msg
+    assert "flow_draws" not in msg and "stage2_trunk" not in msg and "differ" not in msg
+    assert model.cfg == get_config("debug", stage=1)
+
+    def quiet(c):
+        del c["flow_draws"], c["compose_samples"], c["demo_noise"], c["stage2_trunk"]  # the shipped lite metas
+
+    folder = _save_with_config(tmp_path, get_config("debug", stage=1), "old", edit=quiet)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ckpt.load_model(folder)
+
+
+def test_variant_and_stage_come_from_meta_and_a_bad_config_is_refused(tmp_path):
+    v3 = variant(get_config("debug", stage=1), "V3")
+    folder = _save_with_config(tmp_path, v3)
+    meta = json.loads((folder / ckpt.META).read_text())
+    meta["variant"] = "V3"
+    (folder / ckpt.META).write_text(json.dumps(meta))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # V3's reset_hook=False is the variant's own value: no warning
+        model, _ = ckpt.load_model(folder)
+    assert model.cfg.reset_hook is False and model.cfg.stage == 1
+    meta["config"]["head_pool"] = "max"
+    (folder / ckpt.META).write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError, match="records a config that today's Config refuses.*head_pool"):
+        ckpt.load_model(folder)
+
+
+def test_training_fields_are_config_fields():
+    assert TRAINING_FIELDS <= {f.name for f in dataclasses.fields(Config)}
+    assert not TRAINING_FIELDS & {"key_mask", "reset_hook", "se3_bias", "head_pool", "euler_steps", "role_attention",
+                                  "chunk", "history", "use_slots", "use_world", "use_compose", "name"}

@@ -115,13 +115,27 @@ def parse_bddl(text: str) -> dict:
 
 
 @functools.lru_cache(maxsize=None)
+def _benchmark(suite: str):
+    """LIBERO's benchmark object of `suite`, built once. Its constructor prints an "[info] Applying task
+    order index 0 ..." banner (the identity order, which the kit always uses): that print is swallowed here,
+    at its one source, so that logs and notebooks show only what matters."""
+    import contextlib
+    import io
+
+    from libero.libero import benchmark
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        return benchmark.get_benchmark_dict()[suite]()
+
+
+@functools.lru_cache(maxsize=None)
 def task_info(suite: str, task_id: int) -> TaskInfo:
     """Name, instruction and parsed BDDL of LIBERO task `task_id` of `suite`."""
     if suite not in SUITES:
         raise LanguageError(f"unknown suite {suite!r}; valid: {list(SUITES)}")
-    from libero.libero import benchmark, get_libero_path
+    from libero.libero import get_libero_path
 
-    bench = benchmark.get_benchmark_dict()[suite]()
+    bench = _benchmark(suite)
     if not 0 <= task_id < bench.n_tasks:
         raise LanguageError(f"task_id {task_id} outside [0, {bench.n_tasks}) for suite {suite}")
     t = bench.get_task(task_id)
@@ -136,11 +150,9 @@ def task_info(suite: str, task_id: int) -> TaskInfo:
 def libero_instructions() -> tuple[str, ...]:
     """The instructions of all tasks of the four LIBERO suites (the benchmark's and the BDDL files' wording,
     which the env reports), in suite and task order."""
-    from libero.libero import benchmark
-
     out = []
     for s in SUITES:
-        n = benchmark.get_benchmark_dict()[s]().n_tasks
+        n = _benchmark(s).n_tasks
         for i in range(n):
             info = task_info(s, i)
             out += [info.language, info.bddl_language]

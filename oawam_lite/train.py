@@ -63,7 +63,7 @@ STAGE_GROUPS: dict[int, tuple[str, ...]] = {
     2: ("slots", "world_head", "action_head", "role_attn", "act_query"),
 }
 STAGE_NAMES = {0: "Stage 0 (trunk pretraining)", 1: "Stage I (slot-adapter alignment)",
-               2: "Stage II (LoRA finetuning)"}
+               2: "Stage II (policy finetuning)"}
 # The seven trunk projections LoRA adapts (names as in transformers' Chameleon).
 from .params import LORA_TARGETS  # noqa: E402  (one list of the seven projections, shared with the accounting)
 
@@ -637,7 +637,8 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     if progress and d.main:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=end, initial=start, desc=f"{cfg.name} {variant_name} {STAGE_NAMES[stage]}",
+        bar = tqdm(total=end, initial=start, desc=f"{cfg.name} {variant_name} {STAGE_NAMES[stage]}"
+                   + (f" [trunk: {'LoRA' if cfg.stage2_trunk == 'lora' else 'full'}]" if stage == 2 else ""),
                    dynamic_ncols=True, file=sys.stderr)
     done, snap = start, None
     try:

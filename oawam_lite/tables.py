@@ -310,7 +310,8 @@ def paper_vs_interval(paper_pct: float, r: Rate) -> str:
 
 # ---- reading the result files ----------------------------------------------------------------------------------
 def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, list[str]]:
-    """Every CSV under `results` whose header holds `columns`, concatenated; plus their file names.
+    """Every CSV under `results` whose header holds `columns`, concatenated; plus their file names. Folders
+    named `tmp` or `learning_curve` (rows of snapshots that are not the shipped checkpoints) are skipped.
 
     A row repeated by a rerun (same identity columns) is kept once (the last), so appending a rerun never
     double-counts episodes.
@@ -318,8 +319,8 @@ def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, lis
     frames, names = [], []
     if results.is_dir():
         for p in sorted(results.rglob("*.csv")):
-            if "tmp" in p.relative_to(results).parts:
-                continue
+            if {"tmp", "learning_curve"} & set(p.relative_to(results).parts):
+                continue  # scratch rows, and rows of non-shipped checkpoints (learning-curve snapshots)
             try:
                 head = pd.read_csv(p, nrows=0)
             except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError):

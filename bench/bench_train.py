@@ -171,7 +171,8 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=5, help="updates per row (the first one is warm-up)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--kinds", default=",".join(KINDS))
-    p.add_argument("--profile", action="store_true", help="rows of where one Stage-II update's time goes")
+    p.add_argument("--profile", action="store_true",
+                   help="Stage II new vs old recipe, and where one Stage-II update's time goes")
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one row, print JSON
     p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -185,7 +186,7 @@ def main(argv=None) -> None:
               f"{a.steps} updates per row, threads={a.threads}, each row in its own process")
         rows = []
         env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
-        kinds = ["stage2", *PROFILE, "collate"] if a.profile else a.kinds.split(",")
+        kinds = ["stage2", "stage2-old", *PROFILE, "collate"] if a.profile else a.kinds.split(",")
         for kind in kinds:
             r = subprocess.run([sys.executable, __file__, "--one", kind, "--preset", a.preset, "--cache", str(cache),
                                 "--steps", str(a.steps), "--threads", str(a.threads)], capture_output=True, text=True,

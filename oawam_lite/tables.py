@@ -95,58 +95,26 @@ def mean_rate_ci(ks: Sequence[int], ns: Sequence[int], z: float = Z95) -> tuple[
     return mean, max(0.0, mean - half), min(1.0, mean + half)
 
 
-def _betacf(a: float, b: float, x: float) -> float:
-    """The continued fraction of the regularized incomplete beta function (modified Lentz evaluation).
-
-    Returns K with I_x(a, b) = x^a (1 - x)^b / (a B(a, b)) * K, where K = 1 / (1 + d_1 / (1 + d_2 / (1 + ...))),
-    d_{2m+1} = -(a + m)(a + b + m) x / ((a + 2m)(a + 2m + 1)), d_{2m} = m (b - m) x / ((a + 2m - 1)(a + 2m)).
-    Converges fast for x < (a + 1) / (a + b + 2)."""
-    tiny, eps = 1e-300, 1e-15
-    f, c, d = 1.0, 1.0, 0.0  # f approximates the denominator 1 + d_1 / (1 + ...); b_j = 1 for every term
-    for j in range(1, 1000):
-        m = j // 2
-        if j % 2:
-            dj = -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))
-        else:
-            dj = m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m))
-        d = 1.0 + dj * d
-        d = 1.0 / (d if abs(d) > tiny else tiny)
-        c = 1.0 + dj / c
-        c = c if abs(c) > tiny else tiny
-        f *= c * d
-        if abs(c * d - 1.0) < eps:
-            break
-    return 1.0 / f
-
-
-def betainc_reg(a: float, b: float, x: float, y: float | None = None) -> float:
-    """Regularized incomplete beta function I_x(a, b), a, b > 0, x in [0, 1].
-
-    y: 1 - x when the caller has it without round-off (x close to 1); computed as 1 - x otherwise."""
+def betainc_reg(a: float, b: float, x: float) -> float:
+    """Regularized incomplete beta function I_x(a, b), a, b > 0, x in [0, 1] (scipy.special.betainc)."""
     if a <= 0 or b <= 0:
         raise ValueError(f"betainc_reg: need a, b > 0, got a={a}, b={b}")
-    y = 1.0 - x if y is None else y
-    if x <= 0.0:
-        return 0.0
-    if y <= 0.0:
-        return 1.0
-    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log(y))
-    if x < (a + 1) / (a + b + 2):
-        return front * _betacf(a, b, x) / a
-    return 1.0 - front * _betacf(b, a, y) / b  # I_x(a, b) = 1 - I_{1-x}(b, a)
+    from scipy.special import betainc
+
+    return float(betainc(a, b, x))
 
 
 def t_cdf(t: float, df: float) -> float:
-    """P(T <= t) for Student's t with `df` degrees of freedom: 1 - I_{df/(df+t^2)}(df/2, 1/2) / 2 for t >= 0."""
+    """P(T <= t) for Student's t with `df` degrees of freedom (scipy.stats.t)."""
     if df <= 0:
         raise ValueError(f"t_cdf: need df > 0, got {df}")
-    t2 = t * t
-    tail = 0.5 * betainc_reg(df / 2, 0.5, df / (df + t2), t2 / (df + t2))
-    return 1.0 - tail if t >= 0 else tail
+    from scipy.stats import t as student_t
+
+    return float(student_t.cdf(t, df))
 
 
 def t_quantile(p: float, df: float) -> float:
-    """The p-quantile of Student's t with `df` degrees of freedom, by bisection on :func:`t_cdf`.
+    """The p-quantile of Student's t with `df` degrees of freedom (scipy.stats.t).
 
     >>> round(t_quantile(0.975, 1), 3), round(t_quantile(0.975, 4), 3), round(t_quantile(0.975, 30), 3)
     (12.706, 2.776, 2.042)
@@ -155,22 +123,9 @@ def t_quantile(p: float, df: float) -> float:
         raise ValueError(f"t_quantile: need 0 < p < 1, got {p}")
     if df <= 0:
         raise ValueError(f"t_quantile: need df > 0, got {df}")
-    if p == 0.5:
-        return 0.0
-    if p < 0.5:
-        return -t_quantile(1.0 - p, df)
-    lo, hi = 0.0, 1.0
-    while t_cdf(hi, df) < p:
-        lo, hi = hi, 2.0 * hi
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if t_cdf(mid, df) < p:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-12 * max(1.0, hi):
-            break
-    return 0.5 * (lo + hi)
+    from scipy.stats import t as student_t
+
+    return float(student_t.ppf(p, df))
 
 
 def mean_ci(x: Sequence[float], level: float = 0.95) -> tuple[float, float, float, float, int]:

@@ -315,11 +315,11 @@ def _run_job(job: dict) -> list[dict]:
     policy = _policy_for(job["checkpoint"])
     rows = []
     env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"])
+    starts = job.get("starts")  # the training demos' initial states (init_from="demos"), else None
     try:
         for i, (seed, ep) in enumerate(job["episodes"]):
             s = episode_seed(seed, job["suite"], job["task"], job["axis"], job["level"], ep)
             t0 = time.time()
-            starts = job.get("starts")
             init = starts[ep % job["n_init"]] if starts is not None else ep % job["n_init"]
             r = run_episode(env, policy, job["suite"], job["task"], init, s, job["max_steps"],
                             record=bool(job.get("video")) and i == 0)
@@ -340,8 +340,7 @@ def _run_job(job: dict) -> list[dict]:
 def demo_init_states(preset: str, suite: str, task: int) -> list:
     """The recorded initial MuJoCo states (flat arrays) of the preset's demonstrations of `task`, in demo
     order: the states a policy trained on those demos has seen (the overfit check)."""
-    import h5py
-
+    from .data import _demo_keys, _open
     from .paths import demos_dir
     from .sim.env import resolve_task
 
@@ -350,9 +349,8 @@ def demo_init_states(preset: str, suite: str, task: int) -> list:
     if not path.exists():
         raise FileNotFoundError(f"init_from='demos': no demonstrations of task {task} at '{path}' "
                                 f"(oawam demos --preset {preset} --suite {suite})")
-    with h5py.File(path, "r") as f:
-        keys = sorted(f["data"].keys(), key=lambda k: int(k.split("_")[-1]))
-        return [np.asarray(f["data"][k].attrs["init_state"], dtype=np.float64) for k in keys]
+    with _open(path) as f:  # the demo reader's open and demo order (demo_0, demo_1, ..., demo_10)
+        return [np.asarray(f["data"][k].attrs["init_state"], dtype=np.float64) for k in _demo_keys(f, path)]
 
 
 def _done_episodes(out_csv: Path | str, sha: str) -> set[tuple]:

@@ -165,18 +165,13 @@ class OAWAM(nn.Module):
         fm = None
         if "actions" in batch:
             _need(batch, ("action_mask",))
-            K = cfg.flow_draws
-            if K == 1:
-                fm = self.action_head.training_pair(out["cond"], batch["actions"])
-                terms["act"] = L.act_loss(fm["v"], fm["target"], batch["action_mask"])
-            else:
-                # K (tau, eps) draws per sample on the same trunk forward: the same L_act (Eq. 5) in
-                # expectation, estimated with less variance for the cost of K action-head passes.
-                B = out["cond"].shape[0]
-                fmk = self.action_head.training_pair(out["cond"].repeat_interleave(K, 0),
-                                                     batch["actions"].repeat_interleave(K, 0))
-                terms["act"] = L.act_loss(fmk["v"], fmk["target"], batch["action_mask"].repeat_interleave(K, 0))
-                fm = {k: v.view(B, K, *v.shape[1:])[:, 0] for k, v in fmk.items()}  # draw 0 feeds L_compose
+            # K = cfg.flow_draws (tau, eps) draws per sample on the same trunk forward: the same L_act (Eq. 5)
+            # in expectation, estimated with less variance for the cost of K action-head passes (K = 1: Eq. 5).
+            K, B = cfg.flow_draws, out["cond"].shape[0]
+            fmk = self.action_head.training_pair(out["cond"].repeat_interleave(K, 0),
+                                                 batch["actions"].repeat_interleave(K, 0))
+            terms["act"] = L.act_loss(fmk["v"], fmk["target"], batch["action_mask"].repeat_interleave(K, 0))
+            fm = {k: v.view(B, K, *v.shape[1:])[:, 0] for k, v in fmk.items()}  # draw 0 feeds L_compose
             out["v"] = fm["v"]
         if cfg.use_slots and w["world"] > 0:
             _need(batch, ("world_cnt", "world_pose", "world_mask"))

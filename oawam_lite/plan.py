@@ -98,9 +98,8 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
         if m is not None and m.get("complete"):
             sec_per_step.setdefault(r.stage, float(m.get("s_per_step") or 0.0))
             continue
-        est = sum(sec_per_step.get(q.stage, 0.0) * (base.steps[q.stage] - int((_meta(folder(base, q, root)) or {})
-                                                                          .get("step", 0)))
-                  for q in runs[i:] if not (_meta(folder(base, q, root)) or {}).get("complete"))
+        est = sum(sec_per_step.get(q["stage"], 0.0) * (q["total"] - q["step"])
+                  for q in status(base, runs[i:], root) if q["state"] != "done")
         when = f"; time left at the s/update measured so far: {est / 60:.0f} min" if est else ""
         print(f"[train-all] {i + 1}/{len(runs)} {r.name} from {r.init or 'scratch'}{when}", flush=True)
         resume = m is not None and (out / "train_state.pt").is_file()

@@ -515,7 +515,8 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
             warnings.warn(f"--init checkpoint is variant {init_meta['variant']!r}, this run {variant_name!r}",
                           stacklevel=2)
     full_trunk = stage == 2 and cfg.stage2_trunk == "full"
-    if stage == 2 and not full_trunk:
+    lora = stage == 2 and not full_trunk
+    if lora:
         add_lora(model, cfg)
     set_trainable(model, stage, full_trunk)
     model.to(d.device)
@@ -582,12 +583,10 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     warned_nograd = False
     groups = [g for g in STAGE_GROUPS[stage] if getattr(_unwrap(model), g, None) is not None]
     meta_common = dict(preset=cfg.name, variant=variant_name, stage=stage, total_steps=total, data_stats=stats,
-                       config=dataclasses.asdict(cfg), trainable_groups=groups + (["lora"] if stage == 2 and not full_trunk else
-                                                                  ["trunk"] if full_trunk else []),
+                       config=dataclasses.asdict(cfg), trainable_groups=groups + (["lora"] if lora else ["trunk"] if full_trunk else []),
                        trainable_params=sum(p.numel() for _, p in named),
                        lora=dict(r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
-                                 targets=list(LORA_TARGETS), merged_into_weights=True)
-                       if stage == 2 and not full_trunk else None,
+                                 targets=list(LORA_TARGETS), merged_into_weights=True) if lora else None,
                        ema=dict(decay=cfg.ema_decay, warmup="min(decay, (1+step)/(10+step))",
                                 weights_are_ema=True) if stage == 2 else None,
                        init=None if init_meta is None else dict(path=str(init), preset=init_meta["preset"],
@@ -638,7 +637,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         from tqdm.auto import tqdm
 
         bar = tqdm(total=end, initial=start, desc=f"{cfg.name} {variant_name} {STAGE_NAMES[stage]}"
-                   + (f" [trunk: {'LoRA' if cfg.stage2_trunk == 'lora' else 'full'}]" if stage == 2 else ""),
+                   + (f" [trunk: {'full' if full_trunk else 'LoRA'}]" if stage == 2 else ""),
                    dynamic_ncols=True, file=sys.stderr)
     done, snap = start, None
     try:

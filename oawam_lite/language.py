@@ -611,9 +611,13 @@ class LabelEncoder:
 
     def __call__(self, phrases: list[str]) -> torch.Tensor:
         """list of n phrases -> (n, label_dim) float."""
-        todo = [p for p in dict.fromkeys(phrases) if p not in self._cache]
-        if todo:
-            self._cache.update(zip(todo, self._embed(todo), strict=True))
+        # one phrase per forward: in a batch, a phrase's embedding moves in the last float bits with the other
+        # phrases beside it (padding, other matmul shapes), so an episode's labels would depend on the tasks
+        # this process embedded before it (a 1e-4 change of the target attention when shipped episodes were
+        # re-run one by one)
+        for p in dict.fromkeys(phrases):
+            if p not in self._cache:
+                self._cache[p] = self._embed([p])[0]
         return torch.stack([self._cache[p] for p in phrases]) if phrases else torch.zeros(0, self.dim)
 
 

@@ -245,6 +245,16 @@ def test_minilm_label_embeddings(minilm):
     assert minilm([]).shape == (0, cfg.label_dim)
 
 
+def test_label_embedding_depends_on_the_phrase_alone():
+    """Not on the other phrases embedded with it or before it (an episode's labels must not depend on the
+    tasks a worker ran earlier: the reproduction check re-runs episodes one by one)."""
+    torch.set_num_threads(1)
+    cfg = get_config("debug")
+    alone = LabelEncoder(cfg)(["alphabet soup"])[0]
+    crowded = LabelEncoder(cfg)(["the cream cheese box on the left of the basket", "alphabet soup", "bbq sauce"])[1]
+    assert torch.equal(alone, crowded)
+
+
 def test_other_label_backends():
     cfg = get_config("debug")
     le = LabelEncoder(cfg, backend="learned")

@@ -39,9 +39,10 @@ def notebook_preset(name: str, preset: str, override: str | None = None) -> str:
     return preset if name[:2] in LITE_NOTEBOOKS else "debug"
 
 
-def execute_notebooks(out: Path, preset: str, timeout: int = 1800,
-                      override: str | None = None) -> list[tuple[str, str, float, str]]:
-    """Run every notebook (OAWAM_PRESET from `notebook_preset`) and save the executed copy under `out`."""
+def execute_notebooks(out: Path, preset: str, timeout: int = 1800, override: str | None = None,
+                      only: tuple[str, ...] | None = None) -> list[tuple[str, str, float, str]]:
+    """Run every notebook (OAWAM_PRESET from `notebook_preset`; `only`: those whose number is listed) and save
+    the executed copy under `out`; returns (name, status, seconds, preset) per notebook."""
     import nbformat
     from nbconvert.preprocessors import ExecutePreprocessor
 
@@ -50,6 +51,8 @@ def execute_notebooks(out: Path, preset: str, timeout: int = 1800,
     env_before = os.environ.get("OAWAM_PRESET")
     try:
         for nb_path in sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb")):
+            if only and nb_path.name[:2] not in only:
+                continue
             nb_preset = notebook_preset(nb_path.name, preset, override)
             os.environ["OAWAM_PRESET"] = nb_preset
             t0 = time.time()

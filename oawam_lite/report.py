@@ -100,6 +100,40 @@ def reproduction_check(out: Path, n: int) -> tuple[int, int]:
     return int((df["status"] == "match").sum()), len(df)
 
 
+RUN_TIMES = REPO / "notebooks" / "run_times.csv"  # measured wall time per notebook and mode (first cells cite it)
+RUN_TIME_COLUMNS = ("notebook", "mode", "status", "seconds", "date", "cores")
+
+
+def read_run_times(path: Path = RUN_TIMES) -> dict[tuple[str, str], dict]:
+    """{(notebook, mode): row} of the measured notebook run times ({} if none were measured)."""
+    import csv
+
+    if not Path(path).exists():
+        return {}
+    with Path(path).open() as f:
+        return {(r["notebook"], r["mode"]): r for r in csv.DictReader(f)}
+
+
+def record_run_times(done: list[tuple[str, str, float, str]], path: Path = RUN_TIMES) -> None:
+    """Merge `execute_notebooks`' (name, status, seconds, preset) into `path`: one row per notebook and mode, the
+    latest measurement kept; a failed run is written with its status, not as a time."""
+    import csv
+    import datetime
+    import re
+
+    rows = read_run_times(path)
+    today, cores = datetime.date.today().isoformat(), str(os.cpu_count())
+    for name, status, seconds, mode in done:
+        status = "ok" if status == "ok" else re.sub(r"\s+", " ", status)[:120]
+        rows[(name, mode)] = dict(notebook=name, mode=mode, status=status, seconds=f"{seconds:.1f}", date=today,
+                                  cores=cores)
+    with Path(path).open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(RUN_TIME_COLUMNS))
+        w.writeheader()
+        for k in sorted(rows):
+            w.writerow({c: rows[k].get(c, "") for c in RUN_TIME_COLUMNS})
+
+
 def _from_scratch(preset: str) -> None:
     script = REPO / "scripts" / "rebuild_all.sh"
     print(f"[report] rebuilding everything with {script} (demos, tokenizer, cache, training, evaluation)")
@@ -141,6 +175,7 @@ def main_job(preset: str = "lite", from_scratch: bool = False, notebooks_preset:
     index.append(f"- [The paper's tables]({_write_paper_tables(out).name})")
     override = notebooks_preset or os.environ.get("OAWAM_REPORT_NB_PRESET") or None
     nbs = execute_notebooks(out / "notebooks", preset, override=override)
+    record_run_times(nbs)  # notebooks/run_times.csv; `python scripts/time_notebooks.py --stamp-only` cites it
     index += ["", "## Executed notebooks", "", "00-04 run in the reduced debug mode CI uses (the same lesson on "
               f"synthetic inputs); 05-08 with `OAWAM_PRESET={preset}`, on the shipped checkpoints and result rows."
               + (f" (Overridden: every notebook with `OAWAM_PRESET={override}`.)" if override else ""),

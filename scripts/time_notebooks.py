@@ -4,8 +4,8 @@
 
 Executes every notebook (notebooks/NN_*.ipynb) once per mode with OAWAM_PRESET=<mode> (the executed copies go to a
 temporary folder; the notebooks themselves are not re-saved with outputs), writes the wall times to
-notebooks/run_times.csv (one row per notebook and mode, with the date and the machine's core count) and puts one
-line into each notebook's first markdown cell:
+notebooks/run_times.csv (one row per notebook and mode, with the date and the machine's core count; `make report`
+adds the runs it makes there too) and puts one line into each notebook's first markdown cell:
 
     *Run time (measured <date>, N-core CPU, `python scripts/time_notebooks.py`): reduced debug mode X s; lite mode Y s.*
 
@@ -16,10 +16,6 @@ machine: the times are wall clock.
 from __future__ import annotations
 
 import argparse
-import csv
-import datetime
-import os
-import re
 import sys
 import tempfile
 from pathlib import Path
@@ -28,24 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 MARK = "*Run time (measured"
-TIMES = REPO / "notebooks" / "run_times.csv"
 MODE_NAME = {"debug": "reduced debug mode", "lite": "lite mode"}
-
-
-def _read_times() -> dict[tuple[str, str], dict]:
-    if not TIMES.exists():
-        return {}
-    with TIMES.open() as f:
-        return {(r["notebook"], r["mode"]): r for r in csv.DictReader(f)}
-
-
-def _write_times(rows: dict[tuple[str, str], dict]) -> None:
-    cols = ["notebook", "mode", "status", "seconds", "date", "cores"]
-    with TIMES.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        for k in sorted(rows):
-            w.writerow({c: rows[k].get(c, "") for c in cols})
 
 
 def run_line(rows: dict[tuple[str, str], dict], notebook: str) -> str | None:
@@ -83,21 +62,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="debug,lite")
     ap.add_argument("--only", default="", help="comma-separated notebook numbers (default: all)")
     ap.add_argument("--timeout", type=int, default=900, help="seconds per cell")
+    ap.add_argument("--stamp-only", action="store_true",
+                    help="run nothing: write the first-cell lines from notebooks/run_times.csv as measured so far "
+                         "(`make report` adds its own runs to it)")
     args = ap.parse_args(argv)
-    from oawam_lite.report import execute_notebooks
+    from oawam_lite.report import execute_notebooks, read_run_times, record_run_times
 
     only = tuple(x.strip() for x in args.only.split(",") if x.strip())
-    rows = _read_times()
-    today = datetime.date.today().isoformat()
-    cores = str(os.cpu_count())
-    for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
-        with tempfile.TemporaryDirectory() as tmp:
-            done = execute_notebooks(Path(tmp), mode, timeout=args.timeout, override=mode, only=only or None)
-        for name, status, seconds, _ in done:
-            status = "ok" if status == "ok" else re.sub(r"\s+", " ", status)[:120]
-            rows[(name, mode)] = dict(notebook=name, mode=mode, status=status, seconds=f"{seconds:.1f}", date=today,
-                                      cores=cores)
-        _write_times(rows)
+    if not args.stamp_only:
+        for mode in [m.strip() for m in args.modes.split(",") if m.strip()]:
+            with tempfile.TemporaryDirectory() as tmp:
+                record_run_times(execute_notebooks(Path(tmp), mode, timeout=args.timeout, override=mode,
+                                                   only=only or None))
+    rows = read_run_times()
     for nb_path in sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb")):
         line = run_line(rows, nb_path.name)
         if line:

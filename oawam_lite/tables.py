@@ -170,7 +170,7 @@ def table1(ro: pd.DataFrame, names: list[str], results: Path) -> str:
             for s, col in SUITE_COLUMNS.items():
                 row[col] = str(rate_of(d[d["suite"] == s])) if (d["suite"] == s).any() else "not run"
             row["avg"] = str(_libero_rate(ro, v))
-            row["seeds"] = ",".join(str(x) for x in sorted(set(d["seed"])))
+            row["seed values"] = ",".join(str(x) for x in sorted(set(d["seed"])))  # which seeds, not how many
             rows.append(row)
         lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, indist), ""]
     paper = paper_table("libero_simpler")
@@ -376,7 +376,9 @@ def table_a2(sw: pd.DataFrame, names: list[str], results: Path) -> str:
                   "named in its `intervention` column.", ""]
     lines += ["## The paper's A2 table (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper_table("swap_binding")), "", "## Pattern check", ""]
-    if len(sw):
+    if not len(sw):
+        lines.append("- No swap-binding rows, so the paper's pattern cannot be checked.")
+    else:
         full = _paper("swap_binding", "swap_binding", "OA-WAM (full)")
         others = {"V1": f"{_n(_paper('swap_binding', 'swap_binding', A2_METHODS['V1']))}",
                   "mean-pool": f"{_n(_paper('swap_binding', 'swap_binding', A2_METHODS['mean-pool']))}",

@@ -223,11 +223,11 @@ PRESETS: dict[str, Config] = {
     # 2.85 vs 1.29 s per Stage-0 step). The Stage-II recipe that made the policy learn on a 2-core CPU
     # (docs/training.md "The lite recipe"): 20 demos per task recorded with DART-style execution noise,
     # the paper's full-finetuning route for the small trunk, 16 flow-matching draws per sample, L_compose's
-    # augmented second forward on 4 of the 16 samples, Stage II as 3 warm-restarted cycles of 2000 updates
-    # (oawam_lite.plan; V0 on libero_object fixed init 0-9: 8/100 after one cycle, 30/100 after two, more after
-    # three: docs/training.md) (make train / oawam train-all).
+    # augmented second forward on 4 of the 16 samples, Stage II as 5 warm-restarted cycles of 2000 updates
+    # (oawam_lite.plan; V0 on libero_object fixed init 0-9: 8/100 after one cycle, 30, 51 and 55/100 after two,
+    # three and four; the LIBERO protocol after five: docs/training.md) (make train / oawam train-all).
     "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
-                   stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=3),
+                   stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=5),
     "paper": Config(
         name="paper", hidden=4096, n_layers=32, n_heads=32, ffn=11008, vocab_size=65536,
         max_positions=4096, addr_dim=32, n_max=16, feat_dim=1024, feat_proj_dim=256, label_dim=256,

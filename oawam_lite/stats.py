@@ -173,7 +173,7 @@ def pattern_sentence(claim: str, a_name: str, a: Rate | tuple, b_name: str, b: R
     (pa, la, ha, na), (pb, lb, hb, nb) = parts(a), parts(b)
     if na == 0 or nb == 0 or pa != pa or pb != pb:
         missing = a_name if na == 0 or pa != pa else b_name
-        return f"{claim}: cannot be checked here, {missing} was not run."
+        return f"{claim}: cannot be checked here, {missing} was not run for this measure."
     sign = 1 if higher_is_better else -1
     better = "above" if higher_is_better else "below"
     if sign * (pa - pb) > 0:

@@ -39,6 +39,11 @@ def notebook_preset(name: str, preset: str, override: str | None = None) -> str:
     return preset if name[:2] in LITE_NOTEBOOKS else "debug"
 
 
+def notebook_paths() -> list[Path]:
+    """The kit's ordered notebooks (notebooks/NN_*.ipynb)."""
+    return sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb"))
+
+
 def execute_notebooks(out: Path, preset: str, timeout: int = 1800, override: str | None = None,
                       only: tuple[str, ...] | None = None) -> list[tuple[str, str, float, str]]:
     """Run every notebook (OAWAM_PRESET from `notebook_preset`; `only`: those whose number is listed) and save
@@ -50,7 +55,7 @@ def execute_notebooks(out: Path, preset: str, timeout: int = 1800, override: str
     done = []
     env_before = os.environ.get("OAWAM_PRESET")
     try:
-        for nb_path in sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb")):
+        for nb_path in notebook_paths():
             if only and nb_path.name[:2] not in only:
                 continue
             nb_preset = notebook_preset(nb_path.name, preset, override)

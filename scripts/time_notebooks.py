@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="run nothing: write the first-cell lines from notebooks/run_times.csv as measured so far "
                          "(`make report` adds its own runs to it)")
     args = ap.parse_args(argv)
-    from oawam_lite.report import execute_notebooks, read_run_times, record_run_times
+    from oawam_lite.report import execute_notebooks, notebook_paths, read_run_times, record_run_times
 
     only = tuple(x.strip() for x in args.only.split(",") if x.strip())
     if not args.stamp_only:
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
                 record_run_times(execute_notebooks(Path(tmp), mode, timeout=args.timeout, override=mode,
                                                    only=only or None))
     rows = read_run_times()
-    for nb_path in sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb")):
+    for nb_path in notebook_paths():
         line = run_line(rows, nb_path.name)
         if line:
             stamp(nb_path, line)

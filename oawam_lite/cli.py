@@ -7,6 +7,7 @@ Each subcommand is a thin wrapper over one library function (imported lazily so
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -47,6 +48,12 @@ def _cmd_train(a: argparse.Namespace) -> None:
     from .train import train
 
     cfg = get_config(a.preset, stage=a.stage)
+    if a.lr is not None:
+        if not a.lr > 0:
+            raise SystemExit(f"--lr must be a positive learning rate, got {a.lr}")
+        lr = list(cfg.lr)
+        lr[a.stage] = float(a.lr)
+        cfg = dataclasses.replace(cfg, lr=tuple(lr))
     train(cfg, variant_name=a.variant, steps=a.steps, out_dir=Path(a.out) if a.out else None,
           init=Path(a.init) if a.init else None, resume=a.resume)
 
@@ -62,7 +69,7 @@ def _cmd_eval(a: argparse.Namespace) -> None:
 
     evaluate(Path(a.checkpoint), suite=a.suite, axis=a.axis, levels=_ints(a.levels), episodes=a.episodes,
              seeds=_ints(a.seeds) or [0], tasks=_ints(a.tasks), workers=a.workers, out_csv=Path(a.out),
-             video=a.video, init_from=a.init_from)
+             video=a.video, init_from=a.init_from, replan=a.replan)
 
 
 def _cmd_eval_plan(a: argparse.Namespace) -> None:
@@ -130,6 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--stage", type=int, choices=(0, 1, 2), required=True)
     s.add_argument("--variant", default="V0", choices=sorted(VARIANTS))
     s.add_argument("--steps", type=int, default=None, help="override the preset's step count for this stage")
+    s.add_argument("--lr", type=float, default=None,
+                   help="override the preset's peak learning rate for this stage (recorded in meta.json)")
     s.add_argument("--init", default=None, help="checkpoint of the previous stage to start from")
     s.add_argument("--resume", action="store_true", help="resume this stage from its last checkpoint")
     s.add_argument("--out", default=None)
@@ -153,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--video", default=None, help="write one rollout video (gif/mp4) here")
     s.add_argument("--init-from", default="fixed", choices=("fixed", "demos"),
                    help="fixed: LIBERO's fixed init states; demos: the training demos' initial states (overfit check)")
+    s.add_argument("--replan", type=int, default=None,
+                   help="query the model every K steps (default: the chunk length, 16); rows get axis 'replan<K>'")
     s.set_defaults(fn=_cmd_eval)
 
     s = sub.add_parser("eval-plan", help="run an evaluation plan of the shipped checkpoints (oawam_lite.evalplan; "

@@ -193,8 +193,9 @@ def save_video(frames: Sequence[np.ndarray], path: Path | str, fps: int = 20) ->
 _WORKER: dict = {}
 
 
-def _policy_for(checkpoint: str):
-    """The worker's policy for `checkpoint` (loaded once per process)."""
+def _policy_for(checkpoint: str, replan: int | None = None):
+    """The worker's policy for `checkpoint` (loaded once per process); `replan` sets its query interval
+    (default: the checkpoint's chunk, the paper's "every 16 steps")."""
     if _WORKER.get("checkpoint") != checkpoint:
         import torch
 
@@ -203,7 +204,12 @@ def _policy_for(checkpoint: str):
         torch.set_num_threads(1)
         _WORKER["policy"] = load_policy(checkpoint)
         _WORKER["checkpoint"] = checkpoint
-    return _WORKER["policy"]
+    policy = _WORKER["policy"]
+    k = int(replan or policy.cfg.chunk)
+    if not 1 <= k <= policy.cfg.chunk:
+        raise ValueError(f"replan must be in 1..{policy.cfg.chunk} (the chunk length), got {replan}")
+    policy.replan = k
+    return policy
 
 
 def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int):
@@ -223,7 +229,7 @@ def _run_job(job: dict) -> list[dict]:
     import torch
 
     torch.set_num_threads(1)
-    policy = _policy_for(job["checkpoint"])
+    policy = _policy_for(job["checkpoint"], job.get("replan"))
     rows = []
     env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"])
     starts = job.get("starts")  # the training demos' initial states (init_from="demos"), else None
@@ -360,7 +366,7 @@ def _check_run(meta: dict, suite: str, episodes: int, tasks) -> list[int]:
 def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: list[int] | None = None,
              episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
              out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
-             max_steps: int | None = None, init_from: str = "fixed"):
+             max_steps: int | None = None, init_from: str = "fixed", replan: int | None = None):
     """Closed-loop rollouts of `checkpoint` on `suite`; appends one row per episode to `out_csv`.
 
     For each task (default: the first `cfg.tasks_per_suite` tasks of the suite, those the preset trains on),
@@ -370,7 +376,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     Returns the new rows as a DataFrame (also appended to `out_csv`, written as each cell finishes).
     `init_from="demos"` (the overfit check of docs/training.md) starts episode e instead from the recorded
     initial MuJoCo state of training demonstration e of the task (the preset's demo file); its rows carry
-    axis `demo_init` so that no table mixes them with the LIBERO protocol's rows.
+    axis `demo_init` so that no table mixes them with the LIBERO protocol's rows. `replan` queries the model
+    every `replan` steps instead of every `cfg.chunk` (an inference-setting study, unperturbed episodes only);
+    rows with a `replan` other than the chunk carry axis `replan<k>`, again kept out of every table.
     """
     if init_from not in ("fixed", "demos"):
         raise ValueError(f"init_from must be 'fixed' (LIBERO's init states) or 'demos', got '{init_from}'")
@@ -392,6 +400,14 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     name = _checkpoint_name(folder)
     sha = meta.get("weights_sha256", "")
     row_axis = "demo_init" if init_from == "demos" else axis
+    chunk = int(meta.get("config", {}).get("chunk", 16))
+    if replan is not None and int(replan) != chunk:
+        if not 1 <= int(replan) <= chunk:
+            raise ValueError(f"replan must be in 1..{chunk} (the checkpoint's chunk length), got {replan}")
+        if axis != "none" or init_from != "fixed":
+            raise ValueError("replan other than the chunk length runs unperturbed episodes from LIBERO's fixed "
+                             "init states only (axis 'none', init_from 'fixed')")
+        row_axis = f"replan{int(replan)}"
     done = _done_episodes(out_csv, sha)
     jobs, n_todo = [], 0
     for t in tasks:
@@ -408,7 +424,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
                     jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite,
                                      task=t, axis=axis, level=lv, seed=s, episodes=part, n_init=n_init,
                                      max_steps=limit, video=None, weights_sha256=sha, starts=starts,
-                                     row_axis=row_axis))
+                                     row_axis=row_axis, replan=replan))
     n_all = len(tasks) * len(levels) * len(seeds) * episodes
     if n_todo < n_all:
         print(f"[eval] {n_all - n_todo} of {n_all} episodes of these weights are already in {out_csv}: "

@@ -80,7 +80,7 @@ def execute_notebooks(out: Path, preset: str, timeout: int = 1800, override: str
 
 
 def shipped_results(preset: str, results: Path) -> None:
-    """Copy the shipped result rows (`data/results/`, folders `tmp` and `learning_curve` left out) into `results`
+    """Copy the shipped result rows (`data/results/`, folders of `results.NOT_SHIPPED_FOLDERS` left out) into `results`
     and measure the latency bench there: the rows every table of this report reads."""
     from .paths import results_dir
     from .results import NOT_SHIPPED_FOLDERS

@@ -25,7 +25,7 @@ REPRO_COLUMNS = ("source_file", "line", "checkpoint", "variant", "suite", "task"
 
 
 def shipped_rows(results: Path | str) -> pd.DataFrame:
-    """Every rollout row under `results` (folders `tmp` and `learning_curve` skipped, as the tables do), with
+    """Every rollout row under `results` (folders of `NOT_SHIPPED_FOLDERS` skipped, as the tables do), with
     the file and 1-based line it came from. A file with a missing column is skipped with its name printed."""
     results = Path(results)
     frames = []

@@ -100,6 +100,16 @@ def test_one_rollout_end_to_end_writes_csv_row_and_repeats(debug_checkpoint, tmp
     evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out2, max_steps=12)
     cols = ["success", "steps", "init_state", "target_lost", "target_attn"]
     assert pd.read_csv(out2).iloc[0][cols].tolist() == rows.iloc[0][cols].tolist()
+    # another query interval is another episode: its row carries axis 'replan<k>', beside the protocol's row
+    from oawam_lite.config import get_config
+
+    k = max(1, get_config("debug").chunk // 2)
+    evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out, max_steps=12,
+             replan=k)
+    assert sorted(pd.read_csv(out)["axis"]) == sorted(["none", f"replan{k}"])
+    for bad in (0, get_config("debug").chunk + 1):
+        with pytest.raises(ValueError, match="replan must be in"):
+            evaluate(debug_checkpoint, "libero_object", episodes=1, tasks=[0], out_csv=out, replan=bad)
 
 
 @pytest.mark.sim

@@ -16,7 +16,10 @@ cycle: the checkpoint a variant ships and the evaluation reads.
 `plan(variants)` lists the stage runs in order, each with the checkpoint it starts from; `train_all` runs
 them: a finished stage (meta.json `complete`) is skipped, an interrupted one resumes exactly from its last
 saved update (`train(resume=True)`), and every stage prints its progress bar; between stages the time left
-is estimated from the seconds per update measured so far in this plan.
+is estimated from the seconds per update measured so far in this plan. A finished checkpoint whose recorded
+training fields differ from today's preset (`recipe_drift`, e.g. a variant trained before a recipe change) is
+"stale": `train_all` refuses to start, naming each such folder and its differences, rather than skip it (and
+chain today's cycles onto an old recipe) or train over it.
 """
 
 from __future__ import annotations
@@ -27,8 +30,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import VARIANTS, Config, get_config, variant
+from .config import TRAINING_FIELDS, VARIANTS, Config, get_config, variant
 from .paths import checkpoints_dir
+
+
+class PlanError(ValueError):
+    """A training plan that cannot run as asked (e.g. a finished checkpoint of another recipe in its way)."""
 
 SHIPPED = ("V0", "V1", "V2", "V3", "holistic", "no-world", "no-compose", "mean-pool")
 
@@ -92,14 +99,47 @@ def _meta(path: Path) -> dict | None:
     return json.loads(p.read_text()) if p.is_file() else None
 
 
+# training fields that may differ between a finished run and today's plan without making it another recipe:
+# the number of cycles (a plan with more cycles reuses the first ones), the stage (rebuilt per run), the notes
+_SAME_RECIPE_ANYWAY = frozenset({"stage", "stage2_cycles", "extra"})
+
+
+def recipe_drift(meta: dict, cfg: Config) -> list[str]:
+    """How a checkpoint's recorded training config differs from the run `cfg` (preset + variant + stage) would
+    make: 'field: checkpoint X vs plan Y' for every recorded training field that differs (per-stage tuples
+    compared at the run's stage). Fields the checkpoint did not record are not compared."""
+    rec = meta.get("config") or {}
+    out = []
+    for f in sorted(TRAINING_FIELDS - _SAME_RECIPE_ANYWAY):
+        if f not in rec:
+            continue
+        have, want = rec[f], getattr(cfg, f)
+        if f in ("steps", "lr"):
+            have, want = (list(have)[cfg.stage] if isinstance(have, (list, tuple)) and len(have) > cfg.stage
+                          else have), want[cfg.stage]
+        elif isinstance(want, tuple):
+            want = list(want)
+        if isinstance(want, float) and isinstance(have, (int, float)) and not isinstance(have, bool):
+            same = abs(float(have) - want) <= 1e-12 * max(1.0, abs(want))
+        else:
+            same = have == want
+        if not same:
+            out.append(f"{f}: checkpoint {have!r} vs plan {want!r}")
+    return out
+
+
 def status(cfg: Config, runs: list[StageRun], root: Path | None = None) -> list[dict]:
-    """Per run: done / partial (resumable, with its step) / todo."""
+    """Per run: done / partial (resumable, with its step) / todo / stale (a finished checkpoint trained with
+    another recipe than today's preset: `drift` lists the training fields that differ)."""
     rows = []
     for r in runs:
         m = _meta(folder(cfg, r, root))
         state = "todo" if m is None else "done" if m.get("complete") else "partial"
+        drift = recipe_drift(m, variant(dataclasses.replace(cfg, stage=r.stage), r.variant)) if m else []
+        if drift and state == "done":
+            state = "stale"
         rows.append(dict(run=r.name, stage=r.stage, init=r.init, state=state,
-                         step=(m or {}).get("step", 0), total=cfg.steps[r.stage]))
+                         step=(m or {}).get("step", 0), total=cfg.steps[r.stage], drift=drift))
     return rows
 
 
@@ -111,6 +151,13 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
     runs = plan(variants, base.stage2_cycles)
     rows = status(base, runs, root)
     print("[train-all] plan: " + ", ".join(f"{r['run']} ({r['state']})" for r in rows))
+    stale = [r for r in rows if r["state"] == "stale"]
+    if stale:  # skipping it would chain today's recipe onto an old one; retraining over it would lose it
+        lines = "\n".join(f"  {folder(base, q['run'], root)}: {'; '.join(q['drift'][:4])}" for q in stale)
+        raise PlanError(f"{len(stale)} finished checkpoint(s) of this plan were trained with another recipe than "
+                        f"preset '{preset}' today:\n{lines}\nMove them aside (e.g. into a folder 'old/' under "
+                        f"{root or checkpoints_dir()}) to retrain them with today's recipe; nothing was trained or "
+                        f"written.")
     sec_per_step: dict[int, float] = {}
     t0 = time.time()
     for i, r in enumerate(runs):

@@ -310,3 +310,15 @@ def test_train_all_runs_stage2_cycles_as_warm_restarts_and_skips_finished_runs(d
     train_all("debug", variants=("V0",), **kw)  # rerun: every run is done, nothing retrained
     assert _files(out) == before
     assert "V0_stage2_x2 (done)" in capsys.readouterr().out
+    # a finished cycle 1 of another recipe (here: fewer updates recorded) is stale: refused, nothing written
+    import json
+
+    from oawam_lite.plan import PlanError
+
+    meta_path = tmp_path / "debug_V0_stage2" / "meta.json"
+    m = json.loads(meta_path.read_text())
+    m["config"]["steps"] = [2, 2, 1]
+    meta_path.write_text(json.dumps(m))
+    with pytest.raises(PlanError, match=r"debug_V0_stage2: steps: checkpoint 1 vs plan 3"):
+        train_all("debug", variants=("V0",), **kw)
+    assert _files(out) == before

@@ -193,7 +193,7 @@ def save_video(frames: Sequence[np.ndarray], path: Path | str, fps: int = 20) ->
 _WORKER: dict = {}
 
 
-def _policy_for(checkpoint: str, replan: int | None = None):
+def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | None = None):
     """The worker's policy for `checkpoint` (loaded once per process); `replan` sets its query interval
     (default: the checkpoint's chunk, the paper's "every 16 steps")."""
     if _WORKER.get("checkpoint") != checkpoint:
@@ -209,6 +209,7 @@ def _policy_for(checkpoint: str, replan: int | None = None):
     if not 1 <= k <= policy.cfg.chunk:
         raise ValueError(f"replan must be in 1..{policy.cfg.chunk} (the chunk length), got {replan}")
     policy.replan = k
+    policy.euler_steps = int(euler_steps or policy.cfg.euler_steps)
     return policy
 
 
@@ -229,7 +230,7 @@ def _run_job(job: dict) -> list[dict]:
     import torch
 
     torch.set_num_threads(1)
-    policy = _policy_for(job["checkpoint"], job.get("replan"))
+    policy = _policy_for(job["checkpoint"], job.get("replan"), job.get("euler_steps"))
     rows = []
     env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"])
     starts = job.get("starts")  # the training demos' initial states (init_from="demos"), else None
@@ -366,7 +367,8 @@ def _check_run(meta: dict, suite: str, episodes: int, tasks) -> list[int]:
 def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: list[int] | None = None,
              episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
              out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
-             max_steps: int | None = None, init_from: str = "fixed", replan: int | None = None):
+             max_steps: int | None = None, init_from: str = "fixed", replan: int | None = None,
+             euler_steps: int | None = None):
     """Closed-loop rollouts of `checkpoint` on `suite`; appends one row per episode to `out_csv`.
 
     For each task (default: the first `cfg.tasks_per_suite` tasks of the suite, those the preset trains on),
@@ -378,7 +380,8 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     initial MuJoCo state of training demonstration e of the task (the preset's demo file); its rows carry
     axis `demo_init` so that no table mixes them with the LIBERO protocol's rows. `replan` queries the model
     every `replan` steps instead of every `cfg.chunk` (an inference-setting study, unperturbed episodes only);
-    rows with a `replan` other than the chunk carry axis `replan<k>`, again kept out of every table.
+    rows with a `replan` other than the chunk carry axis `replan<k>`, again kept out of every table; likewise
+    `euler_steps` (the action head's Euler steps, default `cfg.euler_steps` = 4): axis `euler<k>`.
     """
     if init_from not in ("fixed", "demos"):
         raise ValueError(f"init_from must be 'fixed' (LIBERO's init states) or 'demos', got '{init_from}'")
@@ -408,6 +411,14 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
             raise ValueError("replan other than the chunk length runs unperturbed episodes from LIBERO's fixed "
                              "init states only (axis 'none', init_from 'fixed')")
         row_axis = f"replan{int(replan)}"
+    n_euler = int(meta.get("config", {}).get("euler_steps", 4))
+    if euler_steps is not None and int(euler_steps) != n_euler:
+        if int(euler_steps) < 1:
+            raise ValueError(f"euler_steps must be a positive int, got {euler_steps}")
+        if axis != "none" or init_from != "fixed":
+            raise ValueError("euler_steps other than the checkpoint's runs unperturbed episodes from LIBERO's fixed "
+                             "init states only (axis 'none', init_from 'fixed')")
+        row_axis = (row_axis + "_" if row_axis.startswith("replan") else "") + f"euler{int(euler_steps)}"
     done = _done_episodes(out_csv, sha)
     jobs, n_todo = [], 0
     for t in tasks:
@@ -424,7 +435,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
                     jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite,
                                      task=t, axis=axis, level=lv, seed=s, episodes=part, n_init=n_init,
                                      max_steps=limit, video=None, weights_sha256=sha, starts=starts,
-                                     row_axis=row_axis, replan=replan))
+                                     row_axis=row_axis, replan=replan, euler_steps=euler_steps))
     n_all = len(tasks) * len(levels) * len(seeds) * episodes
     if n_todo < n_all:
         print(f"[eval] {n_all - n_todo} of {n_all} episodes of these weights are already in {out_csv}: "

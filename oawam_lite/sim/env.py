@@ -27,6 +27,9 @@ Facts this module relies on (each checked here, docs/design.md §4):
   MuJoCo model, so the render context and any model-parameter perturbation survive.
 - LIBERO's placement samplers draw from numpy's global RNG: `reset(seed=s)` seeds it, and the
   build is seeded too (`build_seed`), so a sampled episode depends only on (task, seed).
+- LIBERO samples objects on fixture sites from the sites' poses before the fixtures move; with
+  `hard_reset=False` that counted the fixture's position twice (objects "on the stove" fell off the
+  table): `reset` first puts the placed fixtures at the origin, as a fresh model has them.
 - Instance id k+1 is the k-th key of `model.instances_to_ids` (0 = background).
 - Only one render env per process works (robosuite does not switch GL contexts):
   `close()` one before building another.
@@ -248,12 +251,14 @@ class LiberoEnv:
         task's initial distribution (numpy's global RNG seeded with `seed` when given)."""
         if seed is not None:
             np.random.seed(int(seed) % (2**32))
+        self._home_placed_fixtures()
         self._env.reset()  # LIBERO retries RandomizationError itself
         if seed is not None and init_state is None:
             # LIBERO places objects on fixture sites using the sites' poses *before* the fixtures are moved
             # to this reset's sample, i.e. the previous episode's: a second reset with the same seed makes
             # the layout a function of the seed alone.
             np.random.seed(int(seed) % (2**32))
+            self._home_placed_fixtures()
             self._env.reset()
         for robot in self.raw.robots:  # robosuite never resets the gripper's incremental command
             robot.gripper.current_action = np.zeros(robot.gripper.dof)
@@ -272,6 +277,28 @@ class LiberoEnv:
         self._refresh_names()
         self.steps = 0
         return self.observe()
+
+    def _home_placed_fixtures(self) -> None:
+        """Put the fixtures LIBERO's placement sampler moves (cabinets, stoves, ...) at the world origin.
+
+        LIBERO's `SiteRegionRandomSampler` puts an object "on/in a fixture's region" at
+        `fixture's sampled position + R(fixture's sampled yaw) @ site_xpos`, with `site_xpos` read
+        from the sim *before* the fixtures are moved. On a freshly loaded model (LIBERO's
+        `hard_reset=True`) the fixtures sit at the origin, so `site_xpos` is the site's offset inside
+        its fixture and the sum is right. With `hard_reset=False` the fixture still sits at the
+        previous episode's pose and its position is counted twice: e.g. libero_spatial's "bowl on the
+        stove" was sampled ~0.4 m beside the stove and fell off the table in every seed. Homing the
+        placed fixtures first restores the fresh-model offsets; the sampler then moves them to this
+        reset's pose. Tasks without placed fixtures (libero_object) are untouched.
+        """
+        raw = self.raw
+        m = self.sim.model
+        for sampler in raw.placement_initializer.samplers.values():
+            for obj in sampler.mujoco_objects:
+                if obj.name in raw.fixtures_dict:
+                    b = m.body_name2id(obj.root_body)
+                    m.body_pos[b] = 0.0
+                    m.body_quat[b] = (1.0, 0.0, 0.0, 0.0)
 
     def set_state(self, flat_state: np.ndarray) -> None:
         """Set the MuJoCo state from LIBERO's flattened state [time, qpos, qvel]."""

@@ -129,6 +129,74 @@ def site_box(env, site: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(d.site_xpos[sid]), np.abs(mat @ m.site_size[sid])
 
 
+def collision_geoms(m, bodies: set[int] | None = None, exclude: set[int] = frozenset()) -> list[int]:
+    """Collision geoms (contype or conaffinity set) of `bodies` (None: every body) outside `exclude`."""
+    return [g for g in range(m.ngeom) if m.geom_contype[g] + m.geom_conaffinity[g] > 0
+            and (bodies is None or m.geom_bodyid[g] in bodies) and m.geom_bodyid[g] not in exclude]
+
+
+class Obstacles:
+    """The scene's collision geometry (minus excluded bodies) for clearance and height queries.
+
+    Boxes are kept as boxes (exact point distances: cabinet walls and drawer fronts are thin boxes whose
+    eight corners say little about where they are); other geoms as their world-frame points.
+    """
+
+    def __init__(self, env, exclude_bodies: set[int], min_top: float = -np.inf) -> None:
+        import mujoco
+
+        m, d = env.sim.model._model, env.sim.data._data
+        self.boxes, self.clouds = [], []
+        for g in collision_geoms(m, exclude=exclude_bodies):
+            pts = _geom_points(m, d, g)
+            if pts[:, 2].max() <= min_top or m.geom_bodyid[g] == 0 and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+                continue
+            lo, hi = pts.min(0), pts.max(0)
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+                self.boxes.append((np.array(d.geom_xpos[g]), d.geom_xmat[g].reshape(3, 3).copy(),
+                                   np.array(m.geom_size[g]), lo, hi, g))
+            else:
+                self.clouds.append((pts, lo, hi, g))
+
+    def clearance(self, q: np.ndarray, cap: float = 0.1) -> float:
+        """Smallest distance (m, at most `cap`) from any point of `q` (N, 3) to the obstacles."""
+        qlo, qhi = q.min(0) - cap, q.max(0) + cap
+        best = cap
+        for pos, mat, size, lo, hi, _g in self.boxes:
+            if np.any(lo > qhi) or np.any(hi < qlo):
+                continue
+            local = np.abs((q - pos) @ mat)
+            best = min(best, float(np.min(np.linalg.norm(np.maximum(local - size, 0.0), axis=1))))
+        for pts, lo, hi, _g in self.clouds:
+            if np.any(lo > qhi) or np.any(hi < qlo):
+                continue
+            sel = pts[np.all((pts > qlo) & (pts < qhi), axis=1)]
+            if len(sel):
+                best = min(best, float(np.min(np.linalg.norm(q[:, None] - sel[None], axis=-1))))
+        return best
+
+    def top_along(self, a: np.ndarray, b: np.ndarray, radius: float) -> float:
+        """Highest obstacle top whose footprint comes within `radius` of the xy segment a -> b (-inf: none)."""
+        n = max(2, int(np.linalg.norm(b - a) / 0.01) + 1)
+        path = a[None] + np.linspace(0, 1, n)[:, None] * (b - a)[None]
+        top = -np.inf
+        for pos, mat, size, lo, hi, _g in self.boxes:
+            if hi[2] <= top:
+                continue
+            q = np.c_[path, np.full(n, pos[2])]
+            local = np.abs((q - pos) @ mat)
+            if np.min(np.linalg.norm(np.maximum(local - size, 0.0), axis=1)) < radius:
+                top = hi[2]
+        for pts, lo, hi, _g in self.clouds:
+            if hi[2] <= top:
+                continue
+            d2 = np.min(np.linalg.norm(pts[:, None, :2] - path[None], axis=-1), axis=1)
+            near = d2 < radius
+            if near.any():
+                top = max(top, float(pts[near, 2].max()))
+        return top
+
+
 def _wrap_half_pi(a: float) -> float:
     """Angle difference of two undirected axes, in (-pi/2, pi/2]."""
     return (a + np.pi / 2) % np.pi - np.pi / 2
@@ -145,6 +213,7 @@ class ScriptedExpert:
         self.plan = self._make_plan()
         self.done = False
         self.failed_reason = ""
+        self.phase = "settle"  # what the plan is doing now: a timeout names it
         m = env.sim.model._model
         self._hand = m.body(env.raw.robots[0].robot_model.eef_name).id
         self._grip_site = env.raw.robots[0].eef_site_id
@@ -159,6 +228,45 @@ class ScriptedExpert:
         d = self.env.sim.data
         v = d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]
         return float(np.arctan2(v[1], v[0]))
+
+    def robot_bodies(self) -> set[int]:
+        m = self.env.sim.model._model
+        return set(body_subtree(m, m.body(self.env.raw.robots[0].robot_model.root_body).id))
+
+    def body_set(self, name: str) -> set[int]:
+        """Body ids of object or fixture `name` (its whole subtree)."""
+        m, raw = self.env.sim.model._model, self.env.raw
+        obj = raw.objects_dict.get(name) or raw.fixtures_dict.get(name)
+        return set(body_subtree(m, m.body(obj.root_body).id))
+
+    def hand_points_local(self) -> np.ndarray:
+        """(P, 3) points filling the open hand's collision geoms, in the grip-site frame
+        (x: finger axis, z: approach direction), measured once from the model with the gripper open."""
+        if getattr(self, "_hand_local", None) is None:
+            m, d = self.env.sim.model._model, self.env.sim.data._data
+            hand = set(body_subtree(m, self._hand))
+            site = self.ee()
+            fx = d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]
+            fx = fx / np.linalg.norm(fx)
+            z = d.xmat[self._hand].reshape(3, 3)[:, 2]
+            fx = fx - z * np.dot(fx, z)
+            fx /= np.linalg.norm(fx)
+            frame = np.stack([fx, np.cross(z, fx), z], axis=1)  # columns: world axes of the site frame
+            pts = []
+            for g in collision_geoms(m, hand):
+                local = (_geom_points(m, d, g) - site) @ frame
+                lo, hi = local.min(0), local.max(0)
+                n = np.clip(np.ceil((hi - lo) / 0.012).astype(int) + 1, 2, 12)
+                grid = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], n[i]) for i in range(3)], indexing="ij"), -1)
+                pts.append(grid.reshape(-1, 3))  # the geom's box in the site frame, filled (thin walls fall between vertices)
+            self._hand_local = np.concatenate(pts)
+        return self._hand_local
+
+    def hand_points(self, grip: np.ndarray, yaw: float) -> np.ndarray:
+        """World points of the open hand pointing down with its grip site at `grip` and finger axis `yaw`."""
+        fx = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        z = np.array([0.0, 0.0, -1.0])
+        return grip + self.hand_points_local() @ np.stack([fx, np.cross(z, fx), z])
 
     def gripper_width(self) -> float:
         d = self.env.sim.data
@@ -231,6 +339,11 @@ class ScriptedExpert:
         others = [object_points(env, o) for o in list(env.raw.objects_dict) if o != name]
         others = np.concatenate(others) if others else np.zeros((0, 3))
         near = others[(others[:, 2] > gz - 0.03) & (others[:, 2] < gz + 0.12)]
+        # fixtures around the object (drawer walls, a cabinet's top, a stove's frame): the whole open hand must clear
+        # them; the supports under the object (the table, a drawer's floor) are left out
+        objects = set().union(*[self.body_set(o) for o in env.raw.objects_dict])
+        fixtures = Obstacles(env, self.robot_bodies() | objects, min_top=bottom + 0.005)
+        self._last_fixtures = fixtures
         best, best_score = None, -np.inf
         major = np.arctan2(axes[0, 1], axes[0, 0])
         for k, dyaw in enumerate([0.0, 0.35, -0.35, 0.7, -0.7, np.pi / 2]):
@@ -242,14 +355,15 @@ class ScriptedExpert:
                 continue
             fingers = centre + np.outer([proj.min() - 0.012, proj.max() + 0.012], u)
             clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
+            clear = min(clear, fixtures.clearance(self.hand_points(np.r_[centre, gz], yaw)))
             score = min(clear, 0.06) - 0.01 * k - 0.2 * width
             if score > best_score:
                 best, best_score = yaw, score
         if best is None:  # too wide every way (bowls, plates): pinch the rim
-            return self._rim_grasp(pts, centre, near)
+            return self._rim_grasp(pts, centre, near, fixtures)
         return np.array([centre[0], centre[1], gz]), float(best), pts
 
-    def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray):
+    def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray, fixtures: Obstacles):
         """Grip site on the rim wall, fingers radial (either side of the wall), wall nearest the robot first."""
         top = pts[:, 2].max()
         rim = pts[pts[:, 2] > top - 0.015]
@@ -261,6 +375,7 @@ class ScriptedExpert:
             g = centre + u * (r - 0.012)
             fingers = g + np.outer([-0.03, 0.03], u)
             clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
+            clear = min(clear, fixtures.clearance(self.hand_points(np.r_[g, top - 0.02], ang)))
             toward = -np.dot(u, (centre - base[:2]) / max(np.linalg.norm(centre - base[:2]), 1e-6))
             score = min(clear, 0.05) + 0.02 * toward
             if score > best_score:
@@ -313,6 +428,7 @@ class ScriptedExpert:
         j, opendir, thresh = self._drawer(site)
         if self._is_open(j, thresh):
             return
+        self.phase = f"open {site}"
         b = m.jnt_bodyid[j]
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0]
         front = max(geoms, key=lambda g: float(np.dot(d.geom_xpos[g], opendir)))
@@ -355,6 +471,7 @@ class ScriptedExpert:
         """Grip the knob's raised ridge from above and twist the hand about z past the on threshold."""
         m, d = self.env.sim.model._model, self.env.sim.data._data
         j, thresh = self._knob(name)
+        self.phase = f"turn on {name}"
         b = m.jnt_bodyid[j]
         pts = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom)
                               if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0])
@@ -415,14 +532,46 @@ class ScriptedExpert:
         top = pts[:, 2].max()
         return centre, top + below + 0.01, top + below + 0.04
 
+    def travel(self, target, orient, grip: float, held: str | None = None, vmax=None) -> Iterator[np.ndarray]:
+        """Move the grip site to `target` over everything in the way: rise at the current xy to a transit height,
+        cross at it, descend onto `target` (`orient` as in `_action`; `held`: the object carried, if any).
+
+        The transit height clears the highest collision geometry (robot and held object excluded) within the
+        hand's (or the held object's) footprint radius of the straight xy path: drawer walls and fronts, the
+        cabinet an object sits on, a neighbour taller than the target.
+        """
+        p, ee, target = self.p, self.ee(), np.asarray(target, float)
+        vmax = vmax or (p.v_carry if held else p.v_max)
+        radius, below, skip = 0.05, 0.015, self.robot_bodies()
+        if held is not None:
+            pts = object_points(self.env, held)
+            radius = max(radius, float(np.max(np.linalg.norm(pts[:, :2] - ee[:2], axis=1))) + 0.01)
+            below = max(below, ee[2] - pts[:, 2].min())
+            skip = skip | self.body_set(held)
+        top = Obstacles(self.env, skip).top_along(ee[:2], target[:2], radius)
+        z = float(min(max(ee[2], target[2], top + below + 0.03), max(ee[2], target[2]) + 0.35))
+        if z > ee[2] + p.tol:
+            yield from self.move(np.r_[ee[:2], z], orient, grip, vmax=vmax, max_steps=40)
+        if z > target[2] + p.tol:
+            yield from self.move(np.r_[target[:2], z], orient, grip, vmax=vmax, max_steps=80)
+        yield from self.move(target, orient, grip, vmax=vmax, max_steps=80)
+
+    def _grip_offset(self, obj: str) -> np.ndarray:
+        pts = object_points(self.env, obj)
+        return (pts.min(0) + pts.max(0)) / 2 - self.ee()
+
+    def _holding(self, obj: str, offset: np.ndarray) -> bool:
+        """Whether `obj` still moves with the hand: its centre within 3 cm of where it sat when lifted."""
+        return bool(np.linalg.norm(self._grip_offset(obj) - offset) < 0.03)
+
     def pick_place(self, obj: str, target: str, pred: str) -> Iterator[np.ndarray]:
         p = self.p
-        for _attempt in range(3):
+        for attempt in range(3):
+            self.phase = f"grasp {obj}" + (f" (attempt {attempt + 1})" if attempt else "")
             g, yaw, pts = self.plan_grasp(obj)
             z0 = pts[:, 2].min()
             hover = np.r_[g[:2], pts[:, 2].max() + p.hover]
-            yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], hover[2])], yaw, OPEN, max_steps=30)
-            yield from self.move(hover, yaw, OPEN)
+            yield from self.travel(hover, yaw, OPEN)
             yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
             yield from self.grip(CLOSE)
             xy, release_z, clear_z = self._target_place(target, pred, pts, g[2])
@@ -436,9 +585,15 @@ class ScriptedExpert:
             self.failed_reason = f"could not lift {obj}"
             return
         held = object_points(self.env, obj)
+        offset = self._grip_offset(obj)
         xy, release_z, clear_z = self._target_place(target, pred, held, self.ee()[2])
         xy = xy + (self.ee()[:2] - xy_frame(held)[0])  # keep the grip's offset from the object's centre
-        yield from self.move(np.r_[xy, clear_z], yaw, CLOSE, vmax=p.v_carry, max_steps=80)
+        self.phase = f"carry {obj}"
+        yield from self.travel(np.r_[xy, clear_z], yaw, CLOSE, held=obj)
+        if not self._holding(obj, offset):
+            self.failed_reason = f"dropped {obj} while carrying it"
+            return
+        self.phase = f"place {obj}"
         yield from self.move(np.r_[xy, release_z], yaw, CLOSE, vmax=0.4, max_steps=40)
         yield from self.grip(OPEN)
         yield from self.move(np.r_[xy, clear_z + 0.05], yaw, OPEN, max_steps=20)
@@ -453,6 +608,22 @@ class ScriptedExpert:
         except StopIteration:
             self.done = True
             return None
+
+
+def unmet_goals(env) -> list[tuple]:
+    """The BDDL goal predicates that do not hold now (LIBERO's own check, one predicate at a time)."""
+    return [tuple(g) for g in env.raw.parsed_problem["goal_state"] if not env.raw._eval_predicate(g)]
+
+
+def failure_reason(env, expert: ScriptedExpert, timed_out: bool) -> str:
+    """Why an episode failed, named: the expert's own reason (unsupported goal, could not lift, dropped ...),
+    else 'timeout in <phase>' or 'plan ended, unmet: <predicates>'."""
+    if expert.failed_reason:
+        return expert.failed_reason
+    unmet = " ".join("(" + " ".join(str(x) for x in g) + ")" for g in unmet_goals(env))
+    if timed_out:
+        return f"timeout in {expert.phase}" + (f", unmet: {unmet}" if unmet else "")
+    return f"plan ended, unmet: {unmet}"
 
 
 def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | None = None,
@@ -491,7 +662,7 @@ def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | 
         if succ_at is not None and t >= succ_at + 5:
             break
     success = bool(env.check_success())
-    reason = "" if success else (expert.failed_reason or ("timeout" if t >= max_steps else "plan ended"))
+    reason = "" if success else failure_reason(env, expert, timed_out=t >= max_steps)
     return dict(success=success, steps=t, reason=reason, obs=obs)
 
 

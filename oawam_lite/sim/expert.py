@@ -51,6 +51,9 @@ class ExpertParams:
     release_clearance: float = 0.025  # object bottom this far above a region's floor at release
     tol: float = 0.008  # position tolerance of a waypoint
     max_wait: int = 60  # step cap of one waypoint
+    # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
+    # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
+    push_flat: bool = False
 
 
 # ---------------------------------------------------------------------------------- geometry
@@ -366,6 +369,7 @@ class ScriptedExpert:
     def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray, fixtures: Obstacles):
         """Grip site on the rim wall, fingers radial (either side of the wall), wall nearest the robot first."""
         top = pts[:, 2].max()
+        gz = max(top - 0.02, pts[:, 2].min() + self.p.min_grasp_height)  # a plate's rim is lower than a bowl's
         rim = pts[pts[:, 2] > top - 0.015]
         base = self.env.sim.data.xpos[self.env.sim.model._model.body(self.env.raw.robots[0].robot_model.root_body).id]
         best, best_score = None, -np.inf
@@ -375,13 +379,13 @@ class ScriptedExpert:
             g = centre + u * (r - 0.012)
             fingers = g + np.outer([-0.03, 0.03], u)
             clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
-            clear = min(clear, fixtures.clearance(self.hand_points(np.r_[g, top - 0.02], ang)))
+            clear = min(clear, fixtures.clearance(self.hand_points(np.r_[g, gz], ang)))
             toward = -np.dot(u, (centre - base[:2]) / max(np.linalg.norm(centre - base[:2]), 1e-6))
             score = min(clear, 0.05) + 0.02 * toward
             if score > best_score:
                 best, best_score = (g, ang), score
         g, ang = best
-        return np.array([g[0], g[1], top - 0.02]), float(ang), pts
+        return np.array([g[0], g[1], gz]), float(ang), pts
 
     # ------------------------------------------------------------ plans
     def _make_plan(self) -> list[tuple]:
@@ -497,13 +501,100 @@ class ScriptedExpert:
             if d.qpos[qa] * turn > abs(thresh):
                 return
 
+    # ------------------------------------------------------------ pushing
+    def pushable(self, obj: str, target: str, pred: str) -> bool:
+        """Push rather than carry: `obj` is flat (under 3 cm tall) and wider than the hand every way, and the goal
+        is a region of the surface it already rests on (a plate to the front of the stove)."""
+        m = self.env.sim.model._model
+        if pred != "on" or target not in [m.site(i).name for i in range(m.nsite)]:
+            return False
+        pts = object_points(self.env, obj)
+        if pts[:, 2].max() - pts[:, 2].min() > 0.03:
+            return False
+        centre, axes, ext = xy_frame(pts)
+        if ext.min() <= MAX_OPENING:
+            return False
+        c, half = site_box(self.env, target)
+        return abs(c[2] + half[2] - pts[:, 2].min()) < 0.02
+
+    def push(self, obj: str, target: str, max_steps: int = 200) -> Iterator[np.ndarray]:
+        """Push `obj` along the table into the `target` region's box with the closed fingers.
+
+        Closed loop: each step the pusher aims a little past its contact point on the line from the object's
+        current centre to the region's centre, so a sideways drift is corrected by re-aiming. The contact is the
+        object's back edge, or, where the hand would hit a fixture there (a cabinet's handles behind a plate), the
+        inside of its front rim (fingers down inside a plate). A pusher that loses the object (off the line, or
+        past its contact) lifts, goes round and sets down again (twice at most).
+        """
+        env = self.env
+        goal, half = site_box(env, target)
+        self.phase = f"push {obj}"
+        resets, contact, z_push, d = -1, None, None, np.zeros(2)
+        for _ in range(max_steps):
+            pts = object_points(env, obj)
+            c, z1 = xy_frame(pts)[0], pts[:, 2].max()
+            e = goal[:2] - c
+            if np.all(np.abs(e) < np.maximum(half[:2] - 0.012, 0.005)):
+                break
+            d = e / max(np.linalg.norm(e), 1e-6)
+            rel = self.ee()[:2] - c
+            lateral = np.linalg.norm(rel - d * np.dot(rel, d))
+            if contact is None or lateral > 0.035 or np.dot(rel, d) > contact + 0.02:
+                resets += 1
+                if resets > 2:
+                    self.failed_reason = f"lost {obj} while pushing it (3 approaches)"
+                    return
+                contact, z_push, turn = self._push_contact(obj, pts, c, d)
+                start = c + d * (contact - 0.02)
+                yaw = float(np.arctan2(d[1], d[0])) + turn
+                yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], z1 + 0.05)], yaw, CLOSE, max_steps=20)
+                yield from self.travel(np.r_[start, z1 + 0.05], yaw, CLOSE)
+                yield from self.move(np.r_[start, z_push], yaw, CLOSE, vmax=0.5, max_steps=40)
+                continue
+            yaw = float(np.arctan2(d[1], d[0])) + turn
+            yield self._action(np.r_[c + d * (contact + 0.015), z_push - 0.01], yaw, CLOSE, 0.35)
+        else:
+            self.failed_reason = f"push of {obj} did not reach {target} in {max_steps} steps"
+            return
+        ee = self.ee()
+        yield from self.move(np.r_[ee[:2] - d * 0.03, ee[2]], None, CLOSE, max_steps=15)
+        yield from self.move(np.r_[self.ee()[:2], ee[2] + 0.08], None, OPEN, max_steps=20)
+
+    def _push_contact(self, obj: str, pts: np.ndarray, c, d) -> tuple[float, float, float]:
+        """How to push `obj` (points `pts`, centre `c`) along `d`: (signed distance along `d` from its centre to
+        the pusher's grip site at contact, grip-site height, finger-axis angle to `d`). Contacts: behind its back
+        edge, or inside its front rim (fingers down inside a plate); finger axis across the push or along it. The
+        candidate whose hand clears the scene best there wins; the first listed on a tie (outside, across)."""
+        z0, z1 = pts[:, 2].min(), pts[:, 2].max()
+        proj = (pts[:, :2] - c) @ d
+        side = np.abs((pts[:, :2] - c) @ np.array([-d[1], d[0]]))
+        finger = 0.011  # the closed fingers' half thickness
+        contacts = [(-(float(np.max(-proj)) + finger), max(z0 + 0.015, z1 - 0.002))]  # fingertips against its side
+        ahead = (pts[:, 2] > z1 - 0.008) & (proj > 0) & (side < 0.02)  # the rim straight ahead of the centre
+        if ahead.any():
+            front_in = float(np.min(proj[ahead]))
+            floor = pts[np.linalg.norm(pts[:, :2] - c, axis=1) < front_in - 0.01, 2]
+            if len(floor) and floor.max() < z1 - 0.008 and front_in > 0.03:  # a raised rim round a lower floor
+                contacts.append((front_in - 0.005 - finger, floor.max() + 0.005))
+        obst = Obstacles(self.env, self.robot_bodies() | self.body_set(obj), min_top=z0 + 0.005)
+        best, best_clear = None, -1.0
+        for s, z in contacts:
+            for turn in (np.pi / 2, 0.0):
+                yaw = float(np.arctan2(d[1], d[0])) + turn
+                clear = min(obst.clearance(self.hand_points(np.r_[c + d * (s - 0.02), z], yaw)), 0.01)
+                if clear > best_clear + 1e-9:
+                    best, best_clear = (s, z, turn), clear
+        return float(best[0]), float(best[1]), float(best[2])
+
     def supported(self) -> bool:
         return all(step[0] != "unsupported" for step in self.plan)
 
     def _run(self) -> Iterator[np.ndarray]:
         yield from self.wait(self.p.settle_steps, OPEN)
         for step in self.plan:
-            if step[0] == "pick_place":
+            if step[0] == "pick_place" and self.p.push_flat and self.pushable(step[1], step[2], step[3]):
+                yield from self.push(step[1], step[2])
+            elif step[0] == "pick_place":
                 yield from self.pick_place(step[1], step[2], step[3])
             elif step[0] == "open_drawer":
                 yield from self.open_drawer(step[1])

@@ -29,7 +29,8 @@ def _cmd_demos(a: argparse.Namespace) -> None:
 def _cmd_expert(a: argparse.Namespace) -> None:
     from .sim.expert import success_table
 
-    success_table(get_config(a.preset), suites=a.suite, n_seeds=a.seeds, tasks=_ints(a.tasks), out_csv=Path(a.out))
+    success_table(get_config(a.preset), suites=a.suite, n_seeds=a.seeds, tasks=_ints(a.tasks), out_csv=Path(a.out),
+                  fixed=a.fixed_init)
 
 
 def _cmd_vq(a: argparse.Namespace) -> None:
@@ -121,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", type=int, default=20)
     s.add_argument("--tasks", default=None)
     s.add_argument("--out", default="data/results/expert_success.csv")
+    s.add_argument("--fixed-init", action="store_true",
+                   help="LIBERO's fixed init states 0..seeds-1 instead of sampled ones")
     s.set_defaults(fn=_cmd_expert)
 
     s = sub.add_parser("vq", help="train the lite image tokenizer (VQ-VAE) on the kit's frames")

@@ -183,14 +183,14 @@ class Obstacles:
         n = max(2, int(np.linalg.norm(b - a) / 0.01) + 1)
         path = a[None] + np.linspace(0, 1, n)[:, None] * (b - a)[None]
         top = -np.inf
-        for pos, mat, size, lo, hi, _g in self.boxes:
+        for pos, mat, size, _lo, hi, _g in self.boxes:
             if hi[2] <= top:
                 continue
             q = np.c_[path, np.full(n, pos[2])]
             local = np.abs((q - pos) @ mat)
             if np.min(np.linalg.norm(np.maximum(local - size, 0.0), axis=1)) < radius:
                 top = hi[2]
-        for pts, lo, hi, _g in self.clouds:
+        for pts, _lo, hi, _g in self.clouds:
             if hi[2] <= top:
                 continue
             d2 = np.min(np.linalg.norm(pts[:, None, :2] - path[None], axis=-1), axis=1)
@@ -590,6 +590,10 @@ class ScriptedExpert:
         return all(step[0] != "unsupported" for step in self.plan)
 
     def _run(self) -> Iterator[np.ndarray]:
+        missing = [step[1:] for step in self.plan if step[0] == "unsupported"]
+        if missing:  # fail at once, named: no primitive for a goal predicate (nothing is tried, nothing retried)
+            self.failed_reason = f"unsupported goal {missing[0]}"
+            return
         yield from self.wait(self.p.settle_steps, OPEN)
         for step in self.plan:
             if step[0] == "pick_place" and self.p.push_flat and self.pushable(step[1], step[2], step[3]):
@@ -758,11 +762,14 @@ def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | 
 
 
 def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Sequence[int] | None = None,
-                  out_csv: Path | None = None, seed0: int = 10_000):
+                  out_csv: Path | None = None, seed0: int = 10_000, fixed: bool = False):
     """The expert's success per (suite, task, seed), sampled initial states, no cameras.
 
-    Seeds are `seed0 + k` (k < n_seeds), disjoint from the demo seeds' default range.
-    Prints one summary line per task and saves the table to `out_csv`.
+    Seeds are `seed0 + k` (k < n_seeds), disjoint from the demo seeds' default range; column `init_state` is -1.
+    `fixed`: LIBERO's fixed init states 0..n_seeds-1 instead (column `init_state`; `seed` is -1).
+    Each failed row names its reason (column `reason`: unsupported goal, could not lift, dropped, timeout in
+    <phase>, plan ended with the unmet predicates). Prints one summary line per task and saves the table to
+    `out_csv`.
     """
     import pandas as pd
 
@@ -778,9 +785,10 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
             try:
                 t0 = time.time()
                 for k in range(n_seeds):
-                    r = run_episode(env, seed=seed0 + k)
-                    rows.append(dict(suite=suite, task_id=tid, task=env.task_name, seed=seed0 + k,
-                                     success=int(r["success"]), steps=r["steps"], reason=r["reason"]))
+                    r = run_episode(env, init_state=k) if fixed else run_episode(env, seed=seed0 + k)
+                    rows.append(dict(suite=suite, task_id=tid, task=env.task_name, seed=-1 if fixed else seed0 + k,
+                                     init_state=k if fixed else -1, success=int(r["success"]), steps=r["steps"],
+                                     reason=r["reason"]))
                 sub = [r for r in rows if r["suite"] == suite and r["task_id"] == tid]
                 rate = np.mean([r["success"] for r in sub])
                 print(f"{suite:15s} {tid:2d} {env.task_name[:70]:70s} {rate * 100:5.1f}% "

@@ -1,0 +1,77 @@
+"""The scripted expert on real LIBERO tasks: sampled layouts on fixtures, fixture-aware grasps, named failures.
+
+Each simulator test builds one state-only env (no cameras) and runs at most one short episode (~5 s of CPU).
+"""
+
+import numpy as np
+import pytest
+
+from oawam_lite.config import get_config
+
+
+@pytest.mark.sim
+def test_sampled_bowl_on_the_stove_starts_on_the_stove():
+    """LIBERO samples "on the stove" from the stove's site before the stove moves: without homing the placed
+    fixtures first (LiberoEnv.reset) the bowl was put ~0.4 m beside the stove and fell off the table."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import object_points
+
+    env = LiberoEnv("libero_spatial", 7, get_config("debug"), cameras=False)
+    try:
+        for seed in (0, 1):
+            env.reset(seed=seed)
+            for _ in range(15):
+                env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+            bowl, stove = object_points(env, "akita_black_bowl_1"), object_points(env, "flat_stove_1")
+            centre = (bowl.min(0) + bowl.max(0)) / 2
+            assert np.all(centre[:2] > stove.min(0)[:2]) and np.all(centre[:2] < stove.max(0)[:2]), (seed, centre)
+            assert bowl[:, 2].min() > stove[:, 2].max() - 0.03, "the bowl rests on the stove, not below the table"
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_expert_lifts_the_bowl_out_of_the_drawer_and_places_it():
+    """libero_spatial 4: the bowl sits in the open top drawer. The grasp must keep the hand clear of the drawer's
+    walls (was 'could not lift' 19/20) and the carry must rise over them before crossing (was dragged into them)."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import run_episode
+
+    env = LiberoEnv("libero_spatial", 4, get_config("debug"), cameras=False)
+    try:
+        r = run_episode(env, seed=10_000)
+        assert r["success"], r["reason"]
+        assert r["steps"] < 320
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_unsupported_goal_fails_at_once_with_its_name():
+    """libero_10 3 ends with (Close bottom drawer): no primitive, so the episode fails at step 0 naming the
+    predicate, instead of running the rest of the plan and reporting a timeout."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import run_episode
+
+    env = LiberoEnv("libero_10", 3, get_config("debug"), cameras=False)
+    try:
+        r = run_episode(env, seed=10_000)
+        assert not r["success"] and r["steps"] == 0
+        assert r["reason"] == "unsupported goal ('close', 'white_cabinet_1_bottom_region')"
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_timeout_names_the_phase_and_the_unmet_goal():
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import run_episode
+
+    env = LiberoEnv("libero_object", 0, get_config("debug"), cameras=False)
+    try:
+        r = run_episode(env, seed=10_000, max_steps=40)
+        assert not r["success"] and r["steps"] == 40
+        assert r["reason"].startswith("timeout in grasp alphabet_soup_1"), r["reason"]
+        assert "unmet: (in alphabet_soup_1 basket_1_contain_region)" in r["reason"]
+    finally:
+        env.close()

@@ -51,6 +51,9 @@ class ExpertParams:
     release_clearance: float = 0.025  # object bottom this far above a region's floor at release
     tol: float = 0.008  # position tolerance of a waypoint
     max_wait: int = 60  # step cap of one waypoint
+    # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
+    # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
+    push_flat: bool = False
 
 
 # ---------------------------------------------------------------------------------- geometry
@@ -129,6 +132,74 @@ def site_box(env, site: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array(d.site_xpos[sid]), np.abs(mat @ m.site_size[sid])
 
 
+def collision_geoms(m, bodies: set[int] | None = None, exclude: set[int] = frozenset()) -> list[int]:
+    """Collision geoms (contype or conaffinity set) of `bodies` (None: every body) outside `exclude`."""
+    return [g for g in range(m.ngeom) if m.geom_contype[g] + m.geom_conaffinity[g] > 0
+            and (bodies is None or m.geom_bodyid[g] in bodies) and m.geom_bodyid[g] not in exclude]
+
+
+class Obstacles:
+    """The scene's collision geometry (minus excluded bodies) for clearance and height queries.
+
+    Boxes are kept as boxes (exact point distances: cabinet walls and drawer fronts are thin boxes whose
+    eight corners say little about where they are); other geoms as their world-frame points.
+    """
+
+    def __init__(self, env, exclude_bodies: set[int], min_top: float = -np.inf) -> None:
+        import mujoco
+
+        m, d = env.sim.model._model, env.sim.data._data
+        self.boxes, self.clouds = [], []
+        for g in collision_geoms(m, exclude=exclude_bodies):
+            pts = _geom_points(m, d, g)
+            if pts[:, 2].max() <= min_top or m.geom_bodyid[g] == 0 and m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+                continue
+            lo, hi = pts.min(0), pts.max(0)
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+                self.boxes.append((np.array(d.geom_xpos[g]), d.geom_xmat[g].reshape(3, 3).copy(),
+                                   np.array(m.geom_size[g]), lo, hi, g))
+            else:
+                self.clouds.append((pts, lo, hi, g))
+
+    def clearance(self, q: np.ndarray, cap: float = 0.1) -> float:
+        """Smallest distance (m, at most `cap`) from any point of `q` (N, 3) to the obstacles."""
+        qlo, qhi = q.min(0) - cap, q.max(0) + cap
+        best = cap
+        for pos, mat, size, lo, hi, _g in self.boxes:
+            if np.any(lo > qhi) or np.any(hi < qlo):
+                continue
+            local = np.abs((q - pos) @ mat)
+            best = min(best, float(np.min(np.linalg.norm(np.maximum(local - size, 0.0), axis=1))))
+        for pts, lo, hi, _g in self.clouds:
+            if np.any(lo > qhi) or np.any(hi < qlo):
+                continue
+            sel = pts[np.all((pts > qlo) & (pts < qhi), axis=1)]
+            if len(sel):
+                best = min(best, float(np.min(np.linalg.norm(q[:, None] - sel[None], axis=-1))))
+        return best
+
+    def top_along(self, a: np.ndarray, b: np.ndarray, radius: float) -> float:
+        """Highest obstacle top whose footprint comes within `radius` of the xy segment a -> b (-inf: none)."""
+        n = max(2, int(np.linalg.norm(b - a) / 0.01) + 1)
+        path = a[None] + np.linspace(0, 1, n)[:, None] * (b - a)[None]
+        top = -np.inf
+        for pos, mat, size, _lo, hi, _g in self.boxes:
+            if hi[2] <= top:
+                continue
+            q = np.c_[path, np.full(n, pos[2])]
+            local = np.abs((q - pos) @ mat)
+            if np.min(np.linalg.norm(np.maximum(local - size, 0.0), axis=1)) < radius:
+                top = hi[2]
+        for pts, _lo, hi, _g in self.clouds:
+            if hi[2] <= top:
+                continue
+            d2 = np.min(np.linalg.norm(pts[:, None, :2] - path[None], axis=-1), axis=1)
+            near = d2 < radius
+            if near.any():
+                top = max(top, float(pts[near, 2].max()))
+        return top
+
+
 def _wrap_half_pi(a: float) -> float:
     """Angle difference of two undirected axes, in (-pi/2, pi/2]."""
     return (a + np.pi / 2) % np.pi - np.pi / 2
@@ -145,6 +216,7 @@ class ScriptedExpert:
         self.plan = self._make_plan()
         self.done = False
         self.failed_reason = ""
+        self.phase = "settle"  # what the plan is doing now: a timeout names it
         m = env.sim.model._model
         self._hand = m.body(env.raw.robots[0].robot_model.eef_name).id
         self._grip_site = env.raw.robots[0].eef_site_id
@@ -159,6 +231,45 @@ class ScriptedExpert:
         d = self.env.sim.data
         v = d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]
         return float(np.arctan2(v[1], v[0]))
+
+    def robot_bodies(self) -> set[int]:
+        m = self.env.sim.model._model
+        return set(body_subtree(m, m.body(self.env.raw.robots[0].robot_model.root_body).id))
+
+    def body_set(self, name: str) -> set[int]:
+        """Body ids of object or fixture `name` (its whole subtree)."""
+        m, raw = self.env.sim.model._model, self.env.raw
+        obj = raw.objects_dict.get(name) or raw.fixtures_dict.get(name)
+        return set(body_subtree(m, m.body(obj.root_body).id))
+
+    def hand_points_local(self) -> np.ndarray:
+        """(P, 3) points filling the open hand's collision geoms, in the grip-site frame
+        (x: finger axis, z: approach direction), measured once from the model with the gripper open."""
+        if getattr(self, "_hand_local", None) is None:
+            m, d = self.env.sim.model._model, self.env.sim.data._data
+            hand = set(body_subtree(m, self._hand))
+            site = self.ee()
+            fx = d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]
+            fx = fx / np.linalg.norm(fx)
+            z = d.xmat[self._hand].reshape(3, 3)[:, 2]
+            fx = fx - z * np.dot(fx, z)
+            fx /= np.linalg.norm(fx)
+            frame = np.stack([fx, np.cross(z, fx), z], axis=1)  # columns: world axes of the site frame
+            pts = []
+            for g in collision_geoms(m, hand):
+                local = (_geom_points(m, d, g) - site) @ frame
+                lo, hi = local.min(0), local.max(0)
+                n = np.clip(np.ceil((hi - lo) / 0.012).astype(int) + 1, 2, 12)
+                grid = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], n[i]) for i in range(3)], indexing="ij"), -1)
+                pts.append(grid.reshape(-1, 3))  # the geom's box in the site frame, filled (thin walls fall between vertices)
+            self._hand_local = np.concatenate(pts)
+        return self._hand_local
+
+    def hand_points(self, grip: np.ndarray, yaw: float) -> np.ndarray:
+        """World points of the open hand pointing down with its grip site at `grip` and finger axis `yaw`."""
+        fx = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        z = np.array([0.0, 0.0, -1.0])
+        return grip + self.hand_points_local() @ np.stack([fx, np.cross(z, fx), z])
 
     def gripper_width(self) -> float:
         d = self.env.sim.data
@@ -231,6 +342,11 @@ class ScriptedExpert:
         others = [object_points(env, o) for o in list(env.raw.objects_dict) if o != name]
         others = np.concatenate(others) if others else np.zeros((0, 3))
         near = others[(others[:, 2] > gz - 0.03) & (others[:, 2] < gz + 0.12)]
+        # fixtures around the object (drawer walls, a cabinet's top, a stove's frame): the whole open hand must clear
+        # them; the supports under the object (the table, a drawer's floor) are left out
+        objects = set().union(*[self.body_set(o) for o in env.raw.objects_dict])
+        fixtures = Obstacles(env, self.robot_bodies() | objects, min_top=bottom + 0.005)
+        self._last_fixtures = fixtures
         best, best_score = None, -np.inf
         major = np.arctan2(axes[0, 1], axes[0, 0])
         for k, dyaw in enumerate([0.0, 0.35, -0.35, 0.7, -0.7, np.pi / 2]):
@@ -242,16 +358,18 @@ class ScriptedExpert:
                 continue
             fingers = centre + np.outer([proj.min() - 0.012, proj.max() + 0.012], u)
             clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
+            clear = min(clear, fixtures.clearance(self.hand_points(np.r_[centre, gz], yaw)))
             score = min(clear, 0.06) - 0.01 * k - 0.2 * width
             if score > best_score:
                 best, best_score = yaw, score
         if best is None:  # too wide every way (bowls, plates): pinch the rim
-            return self._rim_grasp(pts, centre, near)
+            return self._rim_grasp(pts, centre, near, fixtures)
         return np.array([centre[0], centre[1], gz]), float(best), pts
 
-    def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray):
+    def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray, fixtures: Obstacles):
         """Grip site on the rim wall, fingers radial (either side of the wall), wall nearest the robot first."""
         top = pts[:, 2].max()
+        gz = max(top - 0.02, pts[:, 2].min() + self.p.min_grasp_height)  # a plate's rim is lower than a bowl's
         rim = pts[pts[:, 2] > top - 0.015]
         base = self.env.sim.data.xpos[self.env.sim.model._model.body(self.env.raw.robots[0].robot_model.root_body).id]
         best, best_score = None, -np.inf
@@ -261,12 +379,13 @@ class ScriptedExpert:
             g = centre + u * (r - 0.012)
             fingers = g + np.outer([-0.03, 0.03], u)
             clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
+            clear = min(clear, fixtures.clearance(self.hand_points(np.r_[g, gz], ang)))
             toward = -np.dot(u, (centre - base[:2]) / max(np.linalg.norm(centre - base[:2]), 1e-6))
             score = min(clear, 0.05) + 0.02 * toward
             if score > best_score:
                 best, best_score = (g, ang), score
         g, ang = best
-        return np.array([g[0], g[1], top - 0.02]), float(ang), pts
+        return np.array([g[0], g[1], gz]), float(ang), pts
 
     # ------------------------------------------------------------ plans
     def _make_plan(self) -> list[tuple]:
@@ -313,6 +432,7 @@ class ScriptedExpert:
         j, opendir, thresh = self._drawer(site)
         if self._is_open(j, thresh):
             return
+        self.phase = f"open {site}"
         b = m.jnt_bodyid[j]
         geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0]
         front = max(geoms, key=lambda g: float(np.dot(d.geom_xpos[g], opendir)))
@@ -355,6 +475,7 @@ class ScriptedExpert:
         """Grip the knob's raised ridge from above and twist the hand about z past the on threshold."""
         m, d = self.env.sim.model._model, self.env.sim.data._data
         j, thresh = self._knob(name)
+        self.phase = f"turn on {name}"
         b = m.jnt_bodyid[j]
         pts = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom)
                               if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0])
@@ -380,13 +501,104 @@ class ScriptedExpert:
             if d.qpos[qa] * turn > abs(thresh):
                 return
 
+    # ------------------------------------------------------------ pushing
+    def pushable(self, obj: str, target: str, pred: str) -> bool:
+        """Push rather than carry: `obj` is flat (under 3 cm tall) and wider than the hand every way, and the goal
+        is a region of the surface it already rests on (a plate to the front of the stove)."""
+        m = self.env.sim.model._model
+        if pred != "on" or target not in [m.site(i).name for i in range(m.nsite)]:
+            return False
+        pts = object_points(self.env, obj)
+        if pts[:, 2].max() - pts[:, 2].min() > 0.03:
+            return False
+        centre, axes, ext = xy_frame(pts)
+        if ext.min() <= MAX_OPENING:
+            return False
+        c, half = site_box(self.env, target)
+        return abs(c[2] + half[2] - pts[:, 2].min()) < 0.02
+
+    def push(self, obj: str, target: str, max_steps: int = 200) -> Iterator[np.ndarray]:
+        """Push `obj` along the table into the `target` region's box with the closed fingers.
+
+        Closed loop: each step the pusher aims a little past its contact point on the line from the object's
+        current centre to the region's centre, so a sideways drift is corrected by re-aiming. The contact is the
+        object's back edge, or, where the hand would hit a fixture there (a cabinet's handles behind a plate), the
+        inside of its front rim (fingers down inside a plate). A pusher that loses the object (off the line, or
+        past its contact) lifts, goes round and sets down again (twice at most).
+        """
+        env = self.env
+        goal, half = site_box(env, target)
+        self.phase = f"push {obj}"
+        resets, contact, z_push, d = -1, None, None, np.zeros(2)
+        for _ in range(max_steps):
+            pts = object_points(env, obj)
+            c, z1 = xy_frame(pts)[0], pts[:, 2].max()
+            e = goal[:2] - c
+            if np.all(np.abs(e) < np.maximum(half[:2] - 0.012, 0.005)):
+                break
+            d = e / max(np.linalg.norm(e), 1e-6)
+            rel = self.ee()[:2] - c
+            lateral = np.linalg.norm(rel - d * np.dot(rel, d))
+            if contact is None or lateral > 0.035 or np.dot(rel, d) > contact + 0.02:
+                resets += 1
+                if resets > 2:
+                    self.failed_reason = f"lost {obj} while pushing it (3 approaches)"
+                    return
+                contact, z_push, turn = self._push_contact(obj, pts, c, d)
+                start = c + d * (contact - 0.02)
+                yaw = float(np.arctan2(d[1], d[0])) + turn
+                yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], z1 + 0.05)], yaw, CLOSE, max_steps=20)
+                yield from self.travel(np.r_[start, z1 + 0.05], yaw, CLOSE)
+                yield from self.move(np.r_[start, z_push], yaw, CLOSE, vmax=0.5, max_steps=40)
+                continue
+            yaw = float(np.arctan2(d[1], d[0])) + turn
+            yield self._action(np.r_[c + d * (contact + 0.015), z_push - 0.01], yaw, CLOSE, 0.35)
+        else:
+            self.failed_reason = f"push of {obj} did not reach {target} in {max_steps} steps"
+            return
+        ee = self.ee()
+        yield from self.move(np.r_[ee[:2] - d * 0.03, ee[2]], None, CLOSE, max_steps=15)
+        yield from self.move(np.r_[self.ee()[:2], ee[2] + 0.08], None, OPEN, max_steps=20)
+
+    def _push_contact(self, obj: str, pts: np.ndarray, c, d) -> tuple[float, float, float]:
+        """How to push `obj` (points `pts`, centre `c`) along `d`: (signed distance along `d` from its centre to
+        the pusher's grip site at contact, grip-site height, finger-axis angle to `d`). Contacts: behind its back
+        edge, or inside its front rim (fingers down inside a plate); finger axis across the push or along it. The
+        candidate whose hand clears the scene best there wins; the first listed on a tie (outside, across)."""
+        z0, z1 = pts[:, 2].min(), pts[:, 2].max()
+        proj = (pts[:, :2] - c) @ d
+        side = np.abs((pts[:, :2] - c) @ np.array([-d[1], d[0]]))
+        finger = 0.011  # the closed fingers' half thickness
+        contacts = [(-(float(np.max(-proj)) + finger), max(z0 + 0.015, z1 - 0.002))]  # fingertips against its side
+        ahead = (pts[:, 2] > z1 - 0.008) & (proj > 0) & (side < 0.02)  # the rim straight ahead of the centre
+        if ahead.any():
+            front_in = float(np.min(proj[ahead]))
+            floor = pts[np.linalg.norm(pts[:, :2] - c, axis=1) < front_in - 0.01, 2]
+            if len(floor) and floor.max() < z1 - 0.008 and front_in > 0.03:  # a raised rim round a lower floor
+                contacts.append((front_in - 0.005 - finger, floor.max() + 0.005))
+        obst = Obstacles(self.env, self.robot_bodies() | self.body_set(obj), min_top=z0 + 0.005)
+        best, best_clear = None, -1.0
+        for s, z in contacts:
+            for turn in (np.pi / 2, 0.0):
+                yaw = float(np.arctan2(d[1], d[0])) + turn
+                clear = min(obst.clearance(self.hand_points(np.r_[c + d * (s - 0.02), z], yaw)), 0.01)
+                if clear > best_clear + 1e-9:
+                    best, best_clear = (s, z, turn), clear
+        return float(best[0]), float(best[1]), float(best[2])
+
     def supported(self) -> bool:
         return all(step[0] != "unsupported" for step in self.plan)
 
     def _run(self) -> Iterator[np.ndarray]:
+        missing = [step[1:] for step in self.plan if step[0] == "unsupported"]
+        if missing:  # fail at once, named: no primitive for a goal predicate (nothing is tried, nothing retried)
+            self.failed_reason = f"unsupported goal {missing[0]}"
+            return
         yield from self.wait(self.p.settle_steps, OPEN)
         for step in self.plan:
-            if step[0] == "pick_place":
+            if step[0] == "pick_place" and self.p.push_flat and self.pushable(step[1], step[2], step[3]):
+                yield from self.push(step[1], step[2])
+            elif step[0] == "pick_place":
                 yield from self.pick_place(step[1], step[2], step[3])
             elif step[0] == "open_drawer":
                 yield from self.open_drawer(step[1])
@@ -415,14 +627,46 @@ class ScriptedExpert:
         top = pts[:, 2].max()
         return centre, top + below + 0.01, top + below + 0.04
 
+    def travel(self, target, orient, grip: float, held: str | None = None, vmax=None) -> Iterator[np.ndarray]:
+        """Move the grip site to `target` over everything in the way: rise at the current xy to a transit height,
+        cross at it, descend onto `target` (`orient` as in `_action`; `held`: the object carried, if any).
+
+        The transit height clears the highest collision geometry (robot and held object excluded) within the
+        hand's (or the held object's) footprint radius of the straight xy path: drawer walls and fronts, the
+        cabinet an object sits on, a neighbour taller than the target.
+        """
+        p, ee, target = self.p, self.ee(), np.asarray(target, float)
+        vmax = vmax or (p.v_carry if held else p.v_max)
+        radius, below, skip = 0.05, 0.015, self.robot_bodies()
+        if held is not None:
+            pts = object_points(self.env, held)
+            radius = max(radius, float(np.max(np.linalg.norm(pts[:, :2] - ee[:2], axis=1))) + 0.01)
+            below = max(below, ee[2] - pts[:, 2].min())
+            skip = skip | self.body_set(held)
+        top = Obstacles(self.env, skip).top_along(ee[:2], target[:2], radius)
+        z = float(min(max(ee[2], target[2], top + below + 0.03), max(ee[2], target[2]) + 0.35))
+        if z > ee[2] + p.tol:
+            yield from self.move(np.r_[ee[:2], z], orient, grip, vmax=vmax, max_steps=40)
+        if z > target[2] + p.tol:
+            yield from self.move(np.r_[target[:2], z], orient, grip, vmax=vmax, max_steps=80)
+        yield from self.move(target, orient, grip, vmax=vmax, max_steps=80)
+
+    def _grip_offset(self, obj: str) -> np.ndarray:
+        pts = object_points(self.env, obj)
+        return (pts.min(0) + pts.max(0)) / 2 - self.ee()
+
+    def _holding(self, obj: str, offset: np.ndarray) -> bool:
+        """Whether `obj` still moves with the hand: its centre within 3 cm of where it sat when lifted."""
+        return bool(np.linalg.norm(self._grip_offset(obj) - offset) < 0.03)
+
     def pick_place(self, obj: str, target: str, pred: str) -> Iterator[np.ndarray]:
         p = self.p
-        for _attempt in range(3):
+        for attempt in range(3):
+            self.phase = f"grasp {obj}" + (f" (attempt {attempt + 1})" if attempt else "")
             g, yaw, pts = self.plan_grasp(obj)
             z0 = pts[:, 2].min()
             hover = np.r_[g[:2], pts[:, 2].max() + p.hover]
-            yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], hover[2])], yaw, OPEN, max_steps=30)
-            yield from self.move(hover, yaw, OPEN)
+            yield from self.travel(hover, yaw, OPEN)
             yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
             yield from self.grip(CLOSE)
             xy, release_z, clear_z = self._target_place(target, pred, pts, g[2])
@@ -436,9 +680,15 @@ class ScriptedExpert:
             self.failed_reason = f"could not lift {obj}"
             return
         held = object_points(self.env, obj)
+        offset = self._grip_offset(obj)
         xy, release_z, clear_z = self._target_place(target, pred, held, self.ee()[2])
         xy = xy + (self.ee()[:2] - xy_frame(held)[0])  # keep the grip's offset from the object's centre
-        yield from self.move(np.r_[xy, clear_z], yaw, CLOSE, vmax=p.v_carry, max_steps=80)
+        self.phase = f"carry {obj}"
+        yield from self.travel(np.r_[xy, clear_z], yaw, CLOSE, held=obj)
+        if not self._holding(obj, offset):
+            self.failed_reason = f"dropped {obj} while carrying it"
+            return
+        self.phase = f"place {obj}"
         yield from self.move(np.r_[xy, release_z], yaw, CLOSE, vmax=0.4, max_steps=40)
         yield from self.grip(OPEN)
         yield from self.move(np.r_[xy, clear_z + 0.05], yaw, OPEN, max_steps=20)
@@ -453,6 +703,22 @@ class ScriptedExpert:
         except StopIteration:
             self.done = True
             return None
+
+
+def unmet_goals(env) -> list[tuple]:
+    """The BDDL goal predicates that do not hold now (LIBERO's own check, one predicate at a time)."""
+    return [tuple(g) for g in env.raw.parsed_problem["goal_state"] if not env.raw._eval_predicate(g)]
+
+
+def failure_reason(env, expert: ScriptedExpert, timed_out: bool) -> str:
+    """Why an episode failed, named: the expert's own reason (unsupported goal, could not lift, dropped ...),
+    else 'timeout in <phase>' or 'plan ended, unmet: <predicates>'."""
+    if expert.failed_reason:
+        return expert.failed_reason
+    unmet = " ".join("(" + " ".join(str(x) for x in g) + ")" for g in unmet_goals(env))
+    if timed_out:
+        return f"timeout in {expert.phase}" + (f", unmet: {unmet}" if unmet else "")
+    return f"plan ended, unmet: {unmet}"
 
 
 def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | None = None,
@@ -491,16 +757,19 @@ def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | 
         if succ_at is not None and t >= succ_at + 5:
             break
     success = bool(env.check_success())
-    reason = "" if success else (expert.failed_reason or ("timeout" if t >= max_steps else "plan ended"))
+    reason = "" if success else failure_reason(env, expert, timed_out=t >= max_steps)
     return dict(success=success, steps=t, reason=reason, obs=obs)
 
 
 def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Sequence[int] | None = None,
-                  out_csv: Path | None = None, seed0: int = 10_000):
+                  out_csv: Path | None = None, seed0: int = 10_000, fixed: bool = False):
     """The expert's success per (suite, task, seed), sampled initial states, no cameras.
 
-    Seeds are `seed0 + k` (k < n_seeds), disjoint from the demo seeds' default range.
-    Prints one summary line per task and saves the table to `out_csv`.
+    Seeds are `seed0 + k` (k < n_seeds), disjoint from the demo seeds' default range; column `init_state` is -1.
+    `fixed`: LIBERO's fixed init states 0..n_seeds-1 instead (column `init_state`; `seed` is -1).
+    Each failed row names its reason (column `reason`: unsupported goal, could not lift, dropped, timeout in
+    <phase>, plan ended with the unmet predicates). Prints one summary line per task and saves the table to
+    `out_csv`.
     """
     import pandas as pd
 
@@ -516,9 +785,10 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
             try:
                 t0 = time.time()
                 for k in range(n_seeds):
-                    r = run_episode(env, seed=seed0 + k)
-                    rows.append(dict(suite=suite, task_id=tid, task=env.task_name, seed=seed0 + k,
-                                     success=int(r["success"]), steps=r["steps"], reason=r["reason"]))
+                    r = run_episode(env, init_state=k) if fixed else run_episode(env, seed=seed0 + k)
+                    rows.append(dict(suite=suite, task_id=tid, task=env.task_name, seed=-1 if fixed else seed0 + k,
+                                     init_state=k if fixed else -1, success=int(r["success"]), steps=r["steps"],
+                                     reason=r["reason"]))
                 sub = [r for r in rows if r["suite"] == suite and r["task_id"] == tid]
                 rate = np.mean([r["success"] for r in sub])
                 print(f"{suite:15s} {tid:2d} {env.task_name[:70]:70s} {rate * 100:5.1f}% "

@@ -51,7 +51,7 @@ def _cmd_train(a: argparse.Namespace) -> None:
     cfg = get_config(a.preset, stage=a.stage)
     if a.lr is not None:
         if not a.lr > 0:
-            raise SystemExit(f"--lr must be a positive learning rate, got {a.lr}")
+            raise ValueError(f"--lr must be a positive learning rate, got {a.lr}")
         lr = list(cfg.lr)
         lr[a.stage] = float(a.lr)
         cfg = dataclasses.replace(cfg, lr=tuple(lr))

@@ -195,7 +195,8 @@ _WORKER: dict = {}
 
 def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | None = None):
     """The worker's policy for `checkpoint` (loaded once per process); `replan` sets its query interval
-    (default: the checkpoint's chunk, the paper's "every 16 steps")."""
+    (default: the checkpoint's chunk, the paper's "every 16 steps") and `euler_steps` its action head's Euler
+    steps (default: the checkpoint's), so every job sets both and none inherits the previous job's."""
     if _WORKER.get("checkpoint") != checkpoint:
         import torch
 

@@ -110,6 +110,16 @@ def test_one_rollout_end_to_end_writes_csv_row_and_repeats(debug_checkpoint, tmp
     for bad in (0, get_config("debug").chunk + 1):
         with pytest.raises(ValueError, match="replan must be in"):
             evaluate(debug_checkpoint, "libero_object", episodes=1, tasks=[0], out_csv=out, replan=bad)
+    # likewise another number of Euler steps of the action head
+    n = get_config("debug").euler_steps + 1
+    evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out, max_steps=12,
+             euler_steps=n)
+    assert sorted(pd.read_csv(out)["axis"]) == sorted(["none", f"replan{k}", f"euler{n}"])
+    with pytest.raises(ValueError, match="euler_steps must be a positive int"):
+        evaluate(debug_checkpoint, "libero_object", episodes=1, tasks=[0], out_csv=out, euler_steps=0)
+    with pytest.raises(ValueError, match="unperturbed episodes"):
+        evaluate(debug_checkpoint, "libero_object", episodes=1, tasks=[0], out_csv=out, euler_steps=n,
+                 init_from="demos")
 
 
 @pytest.mark.sim

@@ -294,6 +294,8 @@ def test_cli_reports_bad_step_count(capsys):
 
     assert main(["train", "--preset", "debug", "--stage", "1", "--steps", "0"]) == 2
     assert "step count must be a positive int, got 0 (--steps)" in capsys.readouterr().err
+    assert main(["train", "--preset", "debug", "--stage", "2", "--lr", "0"]) == 2
+    assert "--lr must be a positive learning rate, got 0.0" in capsys.readouterr().err
 
 
 def test_train_all_runs_stage2_cycles_as_warm_restarts_and_skips_finished_runs(ds, tmp_path, capsys):

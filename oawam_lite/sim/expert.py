@@ -97,15 +97,18 @@ def body_subtree(m, root: int) -> list[int]:
     return out
 
 
+def object_bodies(env, name: str) -> set[int]:
+    """Body ids of object or fixture `name` (its whole subtree)."""
+    m, raw = env.sim.model._model, env.raw
+    obj = raw.objects_dict.get(name) or raw.fixtures_dict.get(name)
+    return set(body_subtree(m, m.body(obj.root_body).id))
+
+
 def object_points(env, name: str) -> np.ndarray:
     """(P, 3) world points of `name`'s collision geoms (its whole body subtree)."""
     m, d = env.sim.model._model, env.sim.data._data
-    raw = env.raw
-    obj = raw.objects_dict.get(name) or raw.fixtures_dict.get(name)
-    root = m.body(obj.root_body).id
-    bodies = set(body_subtree(m, root))
-    pts = [_geom_points(m, d, g) for g in range(m.ngeom)
-           if m.geom_bodyid[g] in bodies and m.geom_contype[g] + m.geom_conaffinity[g] > 0]
+    bodies = object_bodies(env, name)
+    pts = [_geom_points(m, d, g) for g in collision_geoms(m, bodies)]
     if not pts:  # visual-only objects: use every geom
         pts = [_geom_points(m, d, g) for g in range(m.ngeom) if m.geom_bodyid[g] in bodies]
     return np.concatenate(pts)
@@ -236,12 +239,6 @@ class ScriptedExpert:
         m = self.env.sim.model._model
         return set(body_subtree(m, m.body(self.env.raw.robots[0].robot_model.root_body).id))
 
-    def body_set(self, name: str) -> set[int]:
-        """Body ids of object or fixture `name` (its whole subtree)."""
-        m, raw = self.env.sim.model._model, self.env.raw
-        obj = raw.objects_dict.get(name) or raw.fixtures_dict.get(name)
-        return set(body_subtree(m, m.body(obj.root_body).id))
-
     def hand_points_local(self) -> np.ndarray:
         """(P, 3) points filling the open hand's collision geoms, in the grip-site frame
         (x: finger axis, z: approach direction), measured once from the model with the gripper open."""
@@ -344,9 +341,8 @@ class ScriptedExpert:
         near = others[(others[:, 2] > gz - 0.03) & (others[:, 2] < gz + 0.12)]
         # fixtures around the object (drawer walls, a cabinet's top, a stove's frame): the whole open hand must clear
         # them; the supports under the object (the table, a drawer's floor) are left out
-        objects = set().union(*[self.body_set(o) for o in env.raw.objects_dict])
+        objects = set().union(*[object_bodies(env, o) for o in env.raw.objects_dict])
         fixtures = Obstacles(env, self.robot_bodies() | objects, min_top=bottom + 0.005)
-        self._last_fixtures = fixtures
         best, best_score = None, -np.inf
         major = np.arctan2(axes[0, 1], axes[0, 0])
         for k, dyaw in enumerate([0.0, 0.35, -0.35, 0.7, -0.7, np.pi / 2]):
@@ -434,7 +430,7 @@ class ScriptedExpert:
             return
         self.phase = f"open {site}"
         b = m.jnt_bodyid[j]
-        geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0]
+        geoms = collision_geoms(m, {b})
         front = max(geoms, key=lambda g: float(np.dot(d.geom_xpos[g], opendir)))
         c = _geom_points(m, d, front).mean(0)
         # hand pointing into the drawer front, fingers vertical: they close on the horizontal handle bar
@@ -477,8 +473,7 @@ class ScriptedExpert:
         j, thresh = self._knob(name)
         self.phase = f"turn on {name}"
         b = m.jnt_bodyid[j]
-        pts = np.concatenate([_geom_points(m, d, g) for g in range(m.ngeom)
-                              if m.geom_bodyid[g] == b and m.geom_contype[g] + m.geom_conaffinity[g] > 0])
+        pts = np.concatenate([_geom_points(m, d, g) for g in collision_geoms(m, {b})])
         top = pts[:, 2].max()
         ridge = pts[pts[:, 2] > top - 0.025]
         centre, axes, _ = xy_frame(ridge)
@@ -576,7 +571,7 @@ class ScriptedExpert:
             floor = pts[np.linalg.norm(pts[:, :2] - c, axis=1) < front_in - 0.01, 2]
             if len(floor) and floor.max() < z1 - 0.008 and front_in > 0.03:  # a raised rim round a lower floor
                 contacts.append((front_in - 0.005 - finger, floor.max() + 0.005))
-        obst = Obstacles(self.env, self.robot_bodies() | self.body_set(obj), min_top=z0 + 0.005)
+        obst = Obstacles(self.env, self.robot_bodies() | object_bodies(self.env, obj), min_top=z0 + 0.005)
         best, best_clear = None, -1.0
         for s, z in contacts:
             for turn in (np.pi / 2, 0.0):
@@ -642,7 +637,7 @@ class ScriptedExpert:
             pts = object_points(self.env, held)
             radius = max(radius, float(np.max(np.linalg.norm(pts[:, :2] - ee[:2], axis=1))) + 0.01)
             below = max(below, ee[2] - pts[:, 2].min())
-            skip = skip | self.body_set(held)
+            skip = skip | object_bodies(self.env, held)
         top = Obstacles(self.env, skip).top_along(ee[:2], target[:2], radius)
         z = float(min(max(ee[2], target[2], top + below + 0.03), max(ee[2], target[2]) + 0.35))
         if z > ee[2] + p.tol:

@@ -365,6 +365,21 @@ def _check_run(meta: dict, suite: str, episodes: int, tasks) -> list[int]:
     return tasks
 
 
+def _study_tag(name: str, tag: str, value: int | None, default: int, upper: int | None, valid: str, axis: str,
+               init_from: str) -> str:
+    """'<tag><value>' (the row axis of an inference-setting study) where `value` differs from the checkpoint's
+    `default`, else ''. Refuses a value outside 1..`upper` (None: no bound) and a study on a perturbed axis or
+    from the demos' init states."""
+    if value is None or int(value) == default:
+        return ""
+    if not (int(value) >= 1 and (upper is None or int(value) <= upper)):
+        raise ValueError(f"{name} must be {valid}, got {value}")
+    if axis != "none" or init_from != "fixed":
+        raise ValueError(f"{name} other than the checkpoint's runs unperturbed episodes from LIBERO's fixed "
+                         f"init states only (axis 'none', init_from 'fixed')")
+    return f"{tag}{int(value)}"
+
+
 def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: list[int] | None = None,
              episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
              out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
@@ -391,7 +406,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     import pandas as pd
 
     from .checkpoint import read_meta, resolve
-    from .config import SUITE_MAX_STEPS
+    from .config import SUITE_MAX_STEPS, get_config
 
     folder = resolve(checkpoint)
     meta = read_meta(folder)
@@ -404,22 +419,15 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     name = _checkpoint_name(folder)
     sha = meta.get("weights_sha256", "")
     row_axis = "demo_init" if init_from == "demos" else axis
-    chunk = int(meta.get("config", {}).get("chunk", 16))
-    if replan is not None and int(replan) != chunk:
-        if not 1 <= int(replan) <= chunk:
-            raise ValueError(f"replan must be in 1..{chunk} (the checkpoint's chunk length), got {replan}")
-        if axis != "none" or init_from != "fixed":
-            raise ValueError("replan other than the chunk length runs unperturbed episodes from LIBERO's fixed "
-                             "init states only (axis 'none', init_from 'fixed')")
-        row_axis = f"replan{int(replan)}"
-    n_euler = int(meta.get("config", {}).get("euler_steps", 4))
-    if euler_steps is not None and int(euler_steps) != n_euler:
-        if int(euler_steps) < 1:
-            raise ValueError(f"euler_steps must be a positive int, got {euler_steps}")
-        if axis != "none" or init_from != "fixed":
-            raise ValueError("euler_steps other than the checkpoint's runs unperturbed episodes from LIBERO's fixed "
-                             "init states only (axis 'none', init_from 'fixed')")
-        row_axis = (row_axis + "_" if row_axis.startswith("replan") else "") + f"euler{int(euler_steps)}"
+    recorded, preset_cfg = meta.get("config") or {}, get_config(meta["preset"])
+    chunk = int(recorded.get("chunk", preset_cfg.chunk))
+    n_euler = int(recorded.get("euler_steps", preset_cfg.euler_steps))
+    tags = [t for t in (
+        _study_tag("replan", "replan", replan, chunk, chunk, f"in 1..{chunk} (the checkpoint's chunk length)",
+                   axis, init_from),
+        _study_tag("euler_steps", "euler", euler_steps, n_euler, None, "a positive int", axis, init_from)) if t]
+    if tags:
+        row_axis = "_".join(tags)
     done = _done_episodes(out_csv, sha)
     jobs, n_todo = [], 0
     for t in tasks:

@@ -37,6 +37,7 @@ from .paths import checkpoints_dir
 class PlanError(ValueError):
     """A training plan that cannot run as asked (e.g. a finished checkpoint of another recipe in its way)."""
 
+
 SHIPPED = ("V0", "V1", "V2", "V3", "holistic", "no-world", "no-compose", "mean-pool")
 
 
@@ -128,6 +129,11 @@ def recipe_drift(meta: dict, cfg: Config) -> list[str]:
     return out
 
 
+def run_config(base: Config, run: StageRun) -> Config:
+    """The config one run of the plan trains with: `base` at the run's stage, with the run's variant."""
+    return variant(dataclasses.replace(base, stage=run.stage), run.variant)
+
+
 def status(cfg: Config, runs: list[StageRun], root: Path | None = None) -> list[dict]:
     """Per run: done / partial (resumable, with its step) / todo / stale (a finished checkpoint trained with
     another recipe than today's preset: `drift` lists the training fields that differ)."""
@@ -135,7 +141,7 @@ def status(cfg: Config, runs: list[StageRun], root: Path | None = None) -> list[
     for r in runs:
         m = _meta(folder(cfg, r, root))
         state = "todo" if m is None else "done" if m.get("complete") else "partial"
-        drift = recipe_drift(m, variant(dataclasses.replace(cfg, stage=r.stage), r.variant)) if m else []
+        drift = recipe_drift(m, run_config(cfg, r)) if m else []
         if drift and state == "done":
             state = "stale"
         rows.append(dict(run=r.name, stage=r.stage, init=r.init, state=state,
@@ -161,7 +167,7 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
     sec_per_step: dict[int, float] = {}
     t0 = time.time()
     for i, r in enumerate(runs):
-        cfg = variant(dataclasses.replace(base, stage=r.stage), r.variant)
+        cfg = run_config(base, r)
         out = folder(base, r, root)
         m = _meta(out)
         if m is not None and m.get("complete"):

@@ -55,8 +55,32 @@ def _cmd_train(a: argparse.Namespace) -> None:
         lr = list(cfg.lr)
         lr[a.stage] = float(a.lr)
         cfg = dataclasses.replace(cfg, lr=tuple(lr))
+    cfg = _set_fields(cfg, a.set or [])
     train(cfg, variant_name=a.variant, steps=a.steps, out_dir=Path(a.out) if a.out else None,
           init=Path(a.init) if a.init else None, resume=a.resume)
+
+
+def _set_fields(cfg, pairs: list[str]):
+    """`--set KEY=VALUE` overrides of scalar config fields (bool, int, float, str), for studies of the recipe;
+    every value is recorded in the checkpoint's meta.json with the rest of the config."""
+    kinds = {f.name: type(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    over = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or key not in kinds or kinds[key] not in (bool, int, float, str) or key in ("name", "stage"):
+            settable = sorted(k for k, t in kinds.items() if t in (bool, int, float, str) and k not in ("name", "stage"))
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY a scalar config field; one of {settable}")
+        kind = kinds[key]
+        if kind is bool:
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--set {pair!r}: {key} is a bool, give true or false")
+            over[key] = text.lower() in ("true", "1")
+        else:
+            try:
+                over[key] = kind(text)
+            except ValueError:
+                raise ValueError(f"--set {pair!r}: {key} needs a value of type {kind.__name__}") from None
+    return dataclasses.replace(cfg, **over) if over else cfg
 
 
 def _cmd_train_all(a: argparse.Namespace) -> None:
@@ -143,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--steps", type=int, default=None, help="override the preset's step count for this stage")
     s.add_argument("--lr", type=float, default=None,
                    help="override the preset's peak learning rate for this stage (recorded in meta.json)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scalar config field for this run, e.g. past_action_tokens=false (repeatable; "
+                        "recorded in meta.json)")
     s.add_argument("--init", default=None, help="checkpoint of the previous stage to start from")
     s.add_argument("--resume", action="store_true", help="resume this stage from its last checkpoint")
     s.add_argument("--out", default=None)

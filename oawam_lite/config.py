@@ -54,6 +54,7 @@ class Config:
     raw_extra_dim: int = 4  # visibility/role flags: the kit's choice that makes the paper's 540
     cnt_dim: int = 64  # content vector (paper 256)
     time_dim: int = 16  # sinusoidal frame-index encoding (paper 16)
+    frame_time: str = "episode"  # pi^t of frame t: its episode step ("episode") or its place in the T-frame window ("window")
     role_dim: int = 16  # learned robot/object/padding lookup (paper 16)
     addr_hidden: int = 64  # f_addr hidden width (paper 128)
     cnt_hidden: int = 128  # f_cnt hidden width (paper 512)
@@ -72,6 +73,7 @@ class Config:
     # ---- time (§3.1, App. B) -----------------------------------------------------------
     history: int = 4  # T frames of history
     chunk: int = 16  # H action-chunk length
+    past_action_tokens: bool = True  # a_{t-T+1..t-1} as tokens (paper); False: those tokens always carry the zero action
     # ---- heads (App. D) ----------------------------------------------------------------
     world_cnt_hidden: int = 128  # content branch hidden (paper 1024)
     world_pose_hidden: int = 64  # pose branch hidden (paper 256)
@@ -193,6 +195,8 @@ def _validate(c: Config) -> None:
     _check(c.mask_backend in ("sim", "sam3"), "mask_backend", f"must be 'sim' or 'sam3', got {c.mask_backend!r}")
     _check(c.pose_source in ("sim", "camera"), "pose_source", f"must be 'sim' or 'camera', got {c.pose_source!r}")
     _check(c.slot_source in ("sim", "visible"), "slot_source", f"must be 'sim' or 'visible', got {c.slot_source!r}")
+    _check(c.frame_time in ("episode", "window"), "frame_time", f"must be 'episode' or 'window', got {c.frame_time!r}")
+    _check(isinstance(c.past_action_tokens, bool), "past_action_tokens", f"must be a bool, got {c.past_action_tokens!r}")
     _check(c.roles_from in ("bddl", "instruction"), "roles_from",
            f"must be 'bddl' or 'instruction', got {c.roles_from!r}")
     for f in ("warmup_frac", "min_lr_frac", "oa_anneal_frac", "compose_ramp_frac", "role_until_frac",

@@ -55,6 +55,8 @@ class SlotEncoder(nn.Module):
         """raw (B, T, S, raw_dim), addr (B, S, addr_dim), frame_index (B, T), role (B, S) -> e (B, T, S, D)."""
         B, T, S, _ = raw.shape
         cnt = self.f_cnt(raw)  # (B, T, S, cnt_dim)
+        if self.cfg.frame_time == "window":  # T-1 minus the frame's steps before the newest one (newest: T-1)
+            frame_index = frame_index - frame_index[:, -1:] + (T - 1)
         time = sinusoidal(frame_index, self.cfg.time_dim).to(raw.dtype)[:, :, None].expand(B, T, S, -1)
         s = torch.cat((addr[:, None].expand(B, T, S, -1), cnt, time, self.role(role)[:, None].expand(B, T, S, -1)), -1)
         return self.adapter(s)  # (B, T, S, D)

@@ -264,6 +264,8 @@ def build_sequence(cfg: Config, text_ids: torch.Tensor, state: torch.Tensor, vq_
     ids[:, lay.state_pos] = vl.state_start + discretize(state, vl.n_bins)
     ids[:, lay.vq_pos.flatten()] = vl.vq_start + vq_codes.long().reshape(B, T * K)
     if T > 1:
+        if not cfg.past_action_tokens:  # the past-action study: the tokens stay, their content is the zero action
+            past_actions = torch.zeros_like(past_actions)
         ids[:, lay.action_pos.flatten()] = vl.action_start + discretize(past_actions, vl.n_bins).reshape(B, -1)
     key_valid = torch.ones(B, lay.length, dtype=torch.bool)
     key_valid[:, lay.text_pos] = text_ids != vl.pad

@@ -166,3 +166,32 @@ def test_missing_key_is_named_and_a_few_steps_reduce_the_loss():
         opt.step()
         first = first if first is not None else losses["total"].item()
     assert losses["total"].item() < 0.7 * first
+
+
+def test_window_frame_time_reads_only_the_spacing_of_the_frames():
+    """frame_time='window': pi^t encodes a frame's place in the history window, so the same frames at other
+    episode steps give the same action query; the default ('episode') encodes the episode step itself."""
+    for mode, same in (("window", True), ("episode", False)):
+        cfg, m = _model(frame_time=mode)
+        m.eval()
+        b = make_batch(cfg, B=2)
+        b["frame_index"] = torch.tensor([[5, 6, 7, 8], [0, 0, 1, 2]])[:, -cfg.history:]
+        shifted = dict(b, frame_index=b["frame_index"] + 40)
+        with torch.no_grad():
+            o, os_ = m.encode(b), m.encode(shifted)
+        assert torch.allclose(o["act_q"], os_["act_q"], atol=1e-6) == same, mode
+
+
+def test_without_past_action_tokens_the_sequence_ignores_past_actions():
+    from oawam_lite.sequence import build_sequence
+
+    for on in (True, False):
+        cfg = dataclasses.replace(get_config("debug"), past_action_tokens=on)
+        b = make_batch(cfg, B=1)
+        g = torch.Generator().manual_seed(3)
+        args = (torch.full((1, cfg.text_max_len), 0), torch.zeros(1, cfg.state_dim),
+                torch.zeros(1, cfg.history, cfg.n_codes, dtype=torch.long))
+        a1 = torch.rand(1, cfg.history - 1, cfg.action_dim, generator=g) * 2 - 1
+        ids1 = build_sequence(cfg, *args, a1, slot_valid=b["slot_valid"])["input_ids"]
+        ids2 = build_sequence(cfg, *args, -a1, slot_valid=b["slot_valid"])["input_ids"]
+        assert torch.equal(ids1, ids2) == (not on), on

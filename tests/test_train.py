@@ -324,3 +324,19 @@ def test_train_all_runs_stage2_cycles_as_warm_restarts_and_skips_finished_runs(d
     with pytest.raises(PlanError, match=r"debug_V0_stage2: steps: checkpoint 1 vs plan 3"):
         train_all("debug", variants=("V0",), **kw)
     assert _files(out) == before
+
+
+def test_cli_set_overrides_scalar_config_fields_and_refuses_bad_ones(capsys):
+    from oawam_lite.cli import _set_fields, main
+
+    cfg = get_config("debug", stage=2)
+    new = _set_fields(cfg, ["past_action_tokens=false", "frame_time=window", "flow_draws=3"])
+    assert (new.past_action_tokens, new.frame_time, new.flow_draws) == (False, "window", 3)
+    assert _set_fields(cfg, []) == cfg
+    for bad, said in ((["--set", "no_such=1"], "expected KEY=VALUE with KEY a scalar config field"),
+                      (["--set", "past_action_tokens=maybe"], "past_action_tokens is a bool"),
+                      (["--set", "flow_draws=many"], "flow_draws needs a value of type int"),
+                      (["--set", "frame_time=later"], "config field 'frame_time': must be 'episode' or 'window'"),
+                      (["--set", "steps=5"], "expected KEY=VALUE")):
+        assert main(["train", "--preset", "debug", "--stage", "2", *bad]) == 2
+        assert said in capsys.readouterr().err, bad

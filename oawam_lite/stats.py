@@ -6,6 +6,8 @@
   Agresti-Caffo adjustment (:func:`mean_rate_ci`, :func:`mean_of_rates`);
 - a mean of per-episode values (swap cosine, KL, L2): mean +- t s/sqrt(n) with Student's t quantile for
   n - 1 degrees of freedom (:func:`t_quantile`, :func:`mean_ci`, :func:`fmt_mean`);
+- two policies on the same episodes: the exact McNemar test on the discordant pairs (:func:`mcnemar_exact`,
+  :func:`paired`);
 - the verdicts the tables print: :func:`pattern_sentence` (does the kit show the paper's 'a beats b'?) and
   :func:`paper_vs_interval` (where the paper's number lies relative to the kit's interval).
 
@@ -145,6 +147,39 @@ def mean_of_rates(rates: Sequence[Rate]) -> Rate:
         return NOT_RUN
     m, lo, hi = mean_rate_ci([r.k for r in rates], [r.n for r in rates])
     return Rate(sum(r.k for r in rates), sum(r.n for r in rates), lo, hi, mean=m)
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant counts of a paired comparison: b episodes only the
+    first policy solved, c only the second (a binomial test of b against Bin(b + c, 1/2)); 1.0 when b = c = 0.
+
+    >>> round(mcnemar_exact(31, 19), 3)
+    0.119
+    """
+    if b < 0 or c < 0:
+        raise ValueError(f"mcnemar_exact: need non-negative counts, got {b}, {c}")
+    n, k = b + c, min(b, c)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
+
+
+PAIR_KEYS = ("suite", "task", "axis", "level", "init_state", "seed", "episode")
+
+
+def paired(a: pd.DataFrame, b: pd.DataFrame) -> dict:
+    """Two sets of rollout rows compared on the episodes both ran (matched on `PAIR_KEYS`): n, each one's
+    successes, the discordant counts (only_a, only_b) and the exact McNemar p-value."""
+    keys = [k for k in PAIR_KEYS if k in a.columns and k in b.columns]
+    for name, df in (("first", a), ("second", b)):
+        if df.duplicated(keys).any():
+            raise ValueError(f"paired: the {name} rows hold an episode twice (keys {keys})")
+    m = a[keys + ["success"]].merge(b[keys + ["success"]], on=keys, suffixes=("_a", "_b"))
+    sa, sb = m["success_a"].astype(bool), m["success_b"].astype(bool)
+    only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
+    return dict(n=len(m), k_a=int(sa.sum()), k_b=int(sb.sum()), only_a=only_a, only_b=only_b,
+                p=mcnemar_exact(only_a, only_b))
 
 
 def fmt_mean(x: Sequence[float], digits: int = 2) -> str:

@@ -423,3 +423,21 @@ def test_pattern_sentences_read_the_papers_numbers_from_its_csvs(tmp_path, monke
     for k, olds in stale.items():
         for old in olds:
             assert old not in pattern[k], (k, old)
+
+
+def test_paired_comparison_matches_episodes_and_gives_the_exact_mcnemar_p():
+    from oawam_lite.stats import mcnemar_exact, paired
+
+    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(3, 3) == 1.0
+    assert mcnemar_exact(0, 6) == pytest.approx(2 / 64)  # both tails of Bin(6, 1/2) at the extreme
+    assert mcnemar_exact(5, 1) == mcnemar_exact(1, 5)
+    base = dict(suite="libero_object", axis="none", level=0, seed=0, episode=0)
+    a = pd.DataFrame([dict(base, task=t, init_state=i, success=s) for t, i, s in
+                      ((0, 0, True), (0, 1, True), (1, 0, False), (1, 1, True), (2, 0, True))])
+    b = pd.DataFrame([dict(base, task=t, init_state=i, success=s) for t, i, s in
+                      ((0, 1, False), (0, 0, True), (1, 0, True), (1, 1, False))])  # no (2, 0): not paired
+    r = paired(a, b)
+    assert (r["n"], r["k_a"], r["k_b"], r["only_a"], r["only_b"]) == (4, 3, 2, 2, 1)
+    assert r["p"] == pytest.approx(mcnemar_exact(2, 1))
+    with pytest.raises(ValueError, match="first rows hold an episode twice"):
+        paired(pd.concat([a, a]), b)

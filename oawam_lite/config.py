@@ -122,6 +122,7 @@ class Config:
     demos_per_task: int = 5  # per task (lite preset: 20 of libero_object, ~25-35 s of CPU each); paper 50
     tasks_per_suite: int = 10  # first k tasks of each suite
     demo_max_steps: int = 400
+    train_demos: int = 0  # train on the first k demos of each task in the cache's train split (0 = all; the demos curve)
     demo_noise: float = 0.0  # DART-style translation noise executed (not recorded) while the expert demonstrates
     fast_render: bool = True  # reflection, shadows and anti-aliasing off
     # ---- perception backends (docs/design.md §3) --------------------------------------------
@@ -195,6 +196,8 @@ def _validate(c: Config) -> None:
     _check(c.mask_backend in ("sim", "sam3"), "mask_backend", f"must be 'sim' or 'sam3', got {c.mask_backend!r}")
     _check(c.pose_source in ("sim", "camera"), "pose_source", f"must be 'sim' or 'camera', got {c.pose_source!r}")
     _check(c.slot_source in ("sim", "visible"), "slot_source", f"must be 'sim' or 'visible', got {c.slot_source!r}")
+    _check(isinstance(c.train_demos, int) and c.train_demos >= 0, "train_demos",
+           f"must be an int >= 0 (0 = every demo), got {c.train_demos!r}")
     _check(c.frame_time in ("episode", "window"), "frame_time", f"must be 'episode' or 'window', got {c.frame_time!r}")
     _check(isinstance(c.past_action_tokens, bool), "past_action_tokens", f"must be a bool, got {c.past_action_tokens!r}")
     _check(c.roles_from in ("bddl", "instruction"), "roles_from",
@@ -272,7 +275,7 @@ TRAINING_FIELDS: frozenset[str] = frozenset({
     "grad_clip", "ema_decay", "stage2_trunk", "lora_r", "lora_alpha", "lora_dropout", "seed",
     "flow_draws", "compose_samples", "lambda_world", "lambda_vq", "lambda_compose", "lambda_role",
     "lambda_pose", "vq_token_weight", "compose_ramp_frac", "role_until_frac",
-    "demos_per_task", "demo_max_steps", "demo_noise", "extra",
+    "demos_per_task", "train_demos", "demo_max_steps", "demo_noise", "extra",
 })
 
 

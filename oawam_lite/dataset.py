@@ -359,6 +359,12 @@ def make_sample(cfg: Config, ep: dict, t: int, stats: dict, text_ids: torch.Tens
     }
 
 
+def _demo_number(entry: dict) -> int:
+    """The demo's index in its task file, from the cache key's '__d<k>' suffix (-1 if it has none)."""
+    tail = str(entry.get("key", "")).rsplit("__d", 1)
+    return int(tail[1]) if len(tail) == 2 and tail[1].isdigit() else -1
+
+
 class SampleDataset(torch.utils.data.Dataset):
     """Every (episode, pivot t) of one split of the cache; item -> one sample dict (see `make_sample`)."""
 
@@ -374,9 +380,21 @@ class SampleDataset(torch.utils.data.Dataset):
         self.backend = index.get("backend", {})
         self.episodes, self.items = [], []
         tok = _tokenizer(cfg)
-        for e in index["episodes"]:
-            if e["split"] != split:
-                continue
+        chosen = [e for e in index["episodes"] if e["split"] == split]
+        if split == "train" and cfg.train_demos > 0:  # the demos curve: the first k training demos of each task
+            def task_of(e: dict) -> tuple[str, int]:
+                return str(e.get("suite") or ""), -1 if e.get("task_id") is None else int(e["task_id"])
+
+            chosen.sort(key=lambda e: (*task_of(e), _demo_number(e)))
+            seen: dict[tuple, int] = {}
+            keep = []
+            for e in chosen:
+                task = task_of(e)
+                if seen.get(task, 0) < cfg.train_demos:
+                    seen[task] = seen.get(task, 0) + 1
+                    keep.append(e)
+            chosen = keep
+        for e in chosen:
             with np.load(root / f"{e['key']}.npz") as z:
                 ep = {k: z[k] for k in z.files}
             if ep["raw"].shape[1:] != (cfg.n_slots, cfg.raw_dim) or ep["vq"].shape[1] != cfg.n_codes:

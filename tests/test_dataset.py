@@ -223,3 +223,32 @@ def test_build_cache_and_vq_frames_from_demo_files(tmp_path, monkeypatch):
     assert len(ds) == 2 * 6 and ds.episodes[0]["valid"].sum() == 4  # robot + 3 objects
     b = collate([ds[0], ds[7]])
     assert b["role_target"].tolist() == [[1, 2], [1, 2]]
+
+
+def test_train_demos_keeps_the_first_k_training_demos_of_each_task(tmp_path):
+    import dataclasses
+
+    cfg = get_config("debug")
+    per = EpisodePerception(cfg, LiteVQ(cfg).eval(), LabelEncoder(cfg, backend="learned"))
+    eps = []
+    for task in (0, 1):
+        for d in range(6):
+            fe = fake_episode(cfg, 3 + d, seed=10 * task + d)  # lengths tell the demos apart
+            ep = perceive_episode(per, fe["obs"], bddl=fe["bddl"])
+            ep.update(actions=fe["actions"], instruction=fe["instruction"], key=f"libero_object__t{task}__x__d{d}",
+                      suite="libero_object", task_id=task)
+            eps.append(ep)
+    root = write_cache(cfg, eps, tmp_path / "cache")
+    index = json.loads((root / "index.json").read_text())["episodes"]
+    every = SampleDataset(cfg, "train", root)
+    two = SampleDataset(dataclasses.replace(cfg, train_demos=2), "train", root)
+    val_all = SampleDataset(cfg, "val", root)
+    val_two = SampleDataset(dataclasses.replace(cfg, train_demos=2), "val", root)
+    want = []
+    for task in (0, 1):
+        demos = sorted(int(e["key"].rsplit("__d", 1)[1]) for e in index
+                       if e["split"] == "train" and e["task_id"] == task)
+        want += [f"libero_object__t{task}__x__d{d}" for d in demos[:2]]
+    assert sorted(e["key"] for e in two.episodes) == sorted(want)
+    assert len(two) == sum(3 + int(k.rsplit("__d", 1)[1]) for k in want) < len(every)
+    assert len(val_two) == len(val_all)  # the validation split is never cut

@@ -55,14 +55,14 @@ def _cmd_train(a: argparse.Namespace) -> None:
         lr = list(cfg.lr)
         lr[a.stage] = float(a.lr)
         cfg = dataclasses.replace(cfg, lr=tuple(lr))
-    cfg = _set_fields(cfg, a.set or [])
+    cfg = dataclasses.replace(cfg, **_parse_sets(cfg, a.set or []))
     train(cfg, variant_name=a.variant, steps=a.steps, out_dir=Path(a.out) if a.out else None,
           init=Path(a.init) if a.init else None, resume=a.resume)
 
 
-def _set_fields(cfg, pairs: list[str]):
-    """`--set KEY=VALUE` overrides of scalar config fields (bool, int, float, str), for studies of the recipe;
-    every value is recorded in the checkpoint's meta.json with the rest of the config."""
+def _parse_sets(cfg, pairs: list[str]) -> dict:
+    """`--set KEY=VALUE` overrides of scalar config fields (bool, int, float, str), for studies of the recipe,
+    as {field: value}; every value is recorded in the checkpoint's meta.json with the rest of the config."""
     kinds = {f.name: type(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
     over = {}
     for pair in pairs:
@@ -80,13 +80,19 @@ def _set_fields(cfg, pairs: list[str]):
                 over[key] = kind(text)
             except ValueError:
                 raise ValueError(f"--set {pair!r}: {key} needs a value of type {kind.__name__}") from None
-    return dataclasses.replace(cfg, **over) if over else cfg
+    dataclasses.replace(cfg, **over)  # validate the values now, before anything is trained
+    return over
 
 
 def _cmd_train_all(a: argparse.Namespace) -> None:
     from .plan import SHIPPED, train_all
 
-    train_all(a.preset, variants=tuple(a.variants.split(",")) if a.variants else SHIPPED)
+    over = _parse_sets(get_config(a.preset), a.set or [])
+    if over and not a.root:
+        raise ValueError("train-all --set trains another recipe: give it its own --root folder, so that the "
+                         "shipped checkpoints under data/checkpoints/ are not mixed with it")
+    train_all(a.preset, variants=tuple(a.variants.split(",")) if a.variants else SHIPPED,
+              root=Path(a.root) if a.root else None, **over)
 
 
 def _cmd_eval(a: argparse.Namespace) -> None:
@@ -178,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("train-all", help="train the shipped variants' stage chains (oawam_lite.plan; resumable)")
     preset(s)
     s.add_argument("--variants", default=None, help="comma-separated variants (default: every shipped one)")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="a study of the recipe: override a scalar config field (repeatable; needs --root)")
+    s.add_argument("--root", default=None, help="checkpoint folder of the plan (default: data/checkpoints)")
     s.set_defaults(fn=_cmd_train_all)
 
     s = sub.add_parser("eval", help="closed-loop rollouts on LIBERO (fixed init states) and perturbation axes")

@@ -327,12 +327,12 @@ def test_train_all_runs_stage2_cycles_as_warm_restarts_and_skips_finished_runs(d
 
 
 def test_cli_set_overrides_scalar_config_fields_and_refuses_bad_ones(capsys):
-    from oawam_lite.cli import _set_fields, main
+    from oawam_lite.cli import _parse_sets, main
 
     cfg = get_config("debug", stage=2)
-    new = _set_fields(cfg, ["past_action_tokens=false", "frame_time=window", "flow_draws=3"])
-    assert (new.past_action_tokens, new.frame_time, new.flow_draws) == (False, "window", 3)
-    assert _set_fields(cfg, []) == cfg
+    over = _parse_sets(cfg, ["past_action_tokens=false", "frame_time=window", "flow_draws=3"])
+    assert over == {"past_action_tokens": False, "frame_time": "window", "flow_draws": 3}
+    assert _parse_sets(cfg, []) == {}
     for bad, said in ((["--set", "no_such=1"], "expected KEY=VALUE with KEY a scalar config field"),
                       (["--set", "past_action_tokens=maybe"], "past_action_tokens is a bool"),
                       (["--set", "flow_draws=many"], "flow_draws needs a value of type int"),
@@ -340,3 +340,5 @@ def test_cli_set_overrides_scalar_config_fields_and_refuses_bad_ones(capsys):
                       (["--set", "steps=5"], "expected KEY=VALUE")):
         assert main(["train", "--preset", "debug", "--stage", "2", *bad]) == 2
         assert said in capsys.readouterr().err, bad
+    assert main(["train-all", "--preset", "debug", "--set", "train_demos=1"]) == 2
+    assert "give it its own --root folder" in capsys.readouterr().err

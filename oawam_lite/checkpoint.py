@@ -316,12 +316,13 @@ def config_drift(meta: dict, where: str = ""):
     cfg: today's preset (meta['preset'], stage meta['stage']) with the variant meta['variant'], then every field
     recorded in meta['config'] that today's Config knows set to the checkpoint's value. differences: (field,
     checkpoint value, preset value) for the fields outside `config.TRAINING_FIELDS` where the two differ.
-    unknown: recorded fields today's Config lacks (ignored). unrecorded: fields outside TRAINING_FIELDS that
-    meta['config'] lacks (they keep the preset's value) and whose preset value is not the Config class default (a
+    unknown: recorded fields today's Config lacks (ignored). A field of `config.BEFORE_FIELD_EXISTED` that
+    meta['config'] lacks gets the value from before it existed (a difference if today's preset has another).
+    unrecorded: the other fields outside TRAINING_FIELDS that meta['config'] lacks (they keep the preset's value) and whose preset value is not the Config class default (a
     field added later defaults to the behaviour from before it existed); all of them (`None` in place of the list) when the
     meta has no config at all. A recorded config that fails today's validation raises CheckpointError.
     """
-    from .config import TRAINING_FIELDS, Config, get_config, variant
+    from .config import BEFORE_FIELD_EXISTED, TRAINING_FIELDS, Config, get_config, variant
 
     ref = variant(get_config(meta["preset"], stage=int(meta["stage"])), meta["variant"])
     stored = meta.get("config")
@@ -331,6 +332,8 @@ def config_drift(meta: dict, where: str = ""):
     own = set(fields) - {"name", "stage"}  # the preset is checked by name; the stage comes from meta['stage']
     unknown = sorted(k for k in stored if k not in fields)
     over = {k: _from_json(v, getattr(ref, k)) for k, v in stored.items() if k in own}
+    # a field added after the checkpoint was saved: the value that gives the behaviour from before it existed
+    over.update({k: v for k, v in BEFORE_FIELD_EXISTED.items() if k in own and k not in stored})
     try:
         cfg = dataclasses.replace(ref, **over)
     except (ValueError, TypeError) as e:
@@ -340,7 +343,8 @@ def config_drift(meta: dict, where: str = ""):
     # a field added to Config after the checkpoint was saved keeps the behaviour from before it existed as its
     # class default (e.g. pose_source='sim'): where today's preset still has that default, nothing to warn about
     defaults = {f.name: f.default for f in dataclasses.fields(Config) if f.default is not dataclasses.MISSING}
-    unrecorded = [k for k in watched if k not in stored and not (k in defaults and getattr(ref, k) == defaults[k])]
+    unrecorded = [k for k in watched if k not in stored and k not in BEFORE_FIELD_EXISTED
+                  and not (k in defaults and getattr(ref, k) == defaults[k])]
     return cfg, diffs, unknown, unrecorded
 
 

@@ -279,6 +279,16 @@ TRAINING_FIELDS: frozenset[str] = frozenset({
 })
 
 
+# Fields added to Config after checkpoints had been shipped, each with the value that reproduces the behaviour from
+# before it existed. A meta.json that does not record one of them gets this value whatever today's preset says
+# (checkpoint.config_drift), and a plan compares it so (plan.recipe_drift): a preset that changes one of them
+# does not silently run or chain onto a checkpoint trained without it.
+BEFORE_FIELD_EXISTED: dict[str, object] = {
+    "past_action_tokens": True, "frame_time": "episode", "train_demos": 0,
+    "pose_source": "sim", "slot_source": "sim", "roles_from": "bddl",
+}
+
+
 def _unknown(kind: str, name: str, valid) -> ValueError:
     return ValueError(f"unknown {kind} '{name}'.{did_you_mean(name, valid)} Valid: {sorted(valid)}")
 

@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import TRAINING_FIELDS, VARIANTS, Config, get_config, variant
+from .config import BEFORE_FIELD_EXISTED, TRAINING_FIELDS, VARIANTS, Config, get_config, variant
 from .paths import checkpoints_dir
 
 
@@ -106,12 +106,15 @@ _SAME_RECIPE_ANYWAY = frozenset({"stage", "stage2_cycles", "extra"})
 
 
 def recipe_drift(meta: dict, cfg: Config) -> list[str]:
-    """How a checkpoint's recorded training config differs from the run `cfg` (preset + variant + stage) would
-    make: 'field: checkpoint X vs plan Y' for every recorded training field that differs (per-stage tuples
-    compared at the run's stage). Fields the checkpoint did not record are not compared."""
-    rec = meta.get("config") or {}
+    """How a checkpoint's recorded config differs from the run `cfg` (preset + variant + stage) would make:
+    'field: checkpoint X vs plan Y' for every recorded training field, and every switch of what the model is fed
+    (`config.BEFORE_FIELD_EXISTED`, at its value from before it existed where the checkpoint did not record it),
+    that differs (per-stage tuples compared at the run's stage). Other unrecorded fields are not compared."""
+    rec = dict(meta.get("config") or {})
+    if meta.get("config"):
+        rec.update({k: v for k, v in BEFORE_FIELD_EXISTED.items() if k not in rec})
     out = []
-    for f in sorted(TRAINING_FIELDS - _SAME_RECIPE_ANYWAY):
+    for f in sorted((TRAINING_FIELDS | set(BEFORE_FIELD_EXISTED)) - _SAME_RECIPE_ANYWAY):
         if f not in rec:
             continue
         have, want = rec[f], getattr(cfg, f)

@@ -205,3 +205,20 @@ def test_training_fields_are_config_fields():
     assert TRAINING_FIELDS <= {f.name for f in dataclasses.fields(Config)}
     assert not TRAINING_FIELDS & {"key_mask", "reset_hook", "se3_bias", "head_pool", "euler_steps", "role_attention",
                                   "chunk", "history", "use_slots", "use_world", "use_compose", "name"}
+
+
+def test_a_field_added_later_loads_at_the_value_from_before_it_existed(tmp_path, monkeypatch):
+    """An old meta.json lacks `past_action_tokens`: the checkpoint was trained with the past-action tokens, so it
+    runs with them even where today's preset turns them off, and the warning says so."""
+    from oawam_lite import config as config_mod
+
+    folder = _save_with_config(tmp_path, get_config("debug", stage=1), edit=lambda c: c.pop("past_action_tokens"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model, _ = ckpt.load_model(folder)  # today's preset has them on too: nothing to say
+    assert model.cfg.past_action_tokens is True
+    monkeypatch.setitem(config_mod.PRESETS, "debug",
+                        dataclasses.replace(config_mod.PRESETS["debug"], past_action_tokens=False))
+    with pytest.warns(ckpt.ConfigDriftWarning, match="past_action_tokens: checkpoint True vs preset False"):
+        model, _ = ckpt.load_model(folder)
+    assert model.cfg.past_action_tokens is True

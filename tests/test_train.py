@@ -342,3 +342,22 @@ def test_cli_set_overrides_scalar_config_fields_and_refuses_bad_ones(capsys):
         assert said in capsys.readouterr().err, bad
     assert main(["train-all", "--preset", "debug", "--set", "train_demos=1"]) == 2
     assert "give it its own --root folder" in capsys.readouterr().err
+
+
+def test_a_switch_added_after_a_checkpoint_counts_at_its_old_value_in_the_plan():
+    """A meta.json from before `past_action_tokens` existed was trained with the tokens on: against a plan that
+    turns them off it is another recipe (stale), against one that keeps them on it is not."""
+    from oawam_lite.plan import recipe_drift
+
+    cfg = get_config("debug", stage=2)
+    import json
+
+    recorded = json.loads(json.dumps(dataclasses.asdict(cfg)))  # as meta.json holds it
+    meta = {"config": {k: v for k, v in recorded.items() if k != "past_action_tokens"}}
+    assert recipe_drift(meta, cfg) == []
+    off = dataclasses.replace(cfg, past_action_tokens=False)
+    assert recipe_drift(meta, off) == ["past_action_tokens: checkpoint True vs plan False"]
+    meta["config"]["past_action_tokens"] = False
+    assert recipe_drift(meta, off) == [] and recipe_drift(meta, cfg) == ["past_action_tokens: checkpoint False vs plan True"]
+    meta["config"]["frame_time"] = "window"
+    assert "frame_time: checkpoint 'window' vs plan 'episode'" in recipe_drift(meta, off)

@@ -347,8 +347,8 @@ class LiberoEnv:
         """The kit's observation dict of the current sim state."""
         raw_obs = None
         if self.cameras:
-            if refresh:
-                self.raw._update_observables(force=True)
+            # force_update re-reads every observable (one render per camera); a second
+            # `_update_observables(force=True)` before it would render every camera twice
             raw_obs = self.raw._get_observations(force_update=refresh)
         rs = self.robot_state()
         obs = dict(

@@ -233,8 +233,13 @@ PRESETS: dict[str, Config] = {
     # augmented second forward on 4 of the 16 samples, Stage II as 5 warm-restarted cycles of 2000 updates
     # (oawam_lite.plan; V0 on libero_object fixed init 0-9: 8/100 after one cycle, 30, 51 and 55/100 after two,
     # three and four; the LIBERO protocol after five: docs/training.md) (make train / oawam train-all).
+    # A stated departure from App. B: the lite policy does not read its past actions (past_action_tokens=False,
+    # the T-1 tokens stay and carry the zero action). With them it copied its own executed actions in the closed
+    # loop (docs/training.md "The past-action tokens: a copycat shortcut"): the same chain trained without them
+    # solved 59/100 of libero_object init 0-9 after two cycles against 30/100 with them (exact McNemar p = 4e-5).
     "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
-                   stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=5),
+                   stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=5,
+                   past_action_tokens=False),
     "paper": Config(
         name="paper", hidden=4096, n_layers=32, n_heads=32, ffn=11008, vocab_size=65536,
         max_positions=4096, addr_dim=32, n_max=16, feat_dim=1024, feat_proj_dim=256, label_dim=256,

@@ -70,7 +70,7 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int) -> 
     seed = ev.episode_seed(0, suite, task, "none", 0, init_state)
     try:
         _timed(env, "step", acc, "physics (env.step, cameras off)")
-        render = _timed(ev, "_render_now", acc, "render (2 cameras + segmentation, on the T frames a query reads)")
+        render = _timed(ev, "_render_now", acc, "render (agentview RGB + segmentation, on the T frames a query reads)")
         _timed(policy.perception, "frames", acc, "perception (VQ tokens, masks, slot features)")
         _timed(policy.perception, "reset", acc, "perception reset (labels, roles, addresses at t=0)")
         _timed(policy, "query", acc, "query")

@@ -236,7 +236,8 @@ PRESETS: dict[str, Config] = {
     # A stated departure from App. B: the lite policy does not read its past actions (past_action_tokens=False,
     # the T-1 tokens stay and carry the zero action). With them it copied its own executed actions in the closed
     # loop (docs/training.md "The past-action tokens: a copycat shortcut"): the same chain trained without them
-    # solved 59/100 of libero_object init 0-9 after two cycles against 30/100 with them (exact McNemar p = 4e-5).
+    # solved 59/100 of libero_object init 0-9 after two cycles against 30/100 with them (exact McNemar p = 4e-5), and
+    # 384/500 of the LIBERO protocol after five against 284/500 (p = 2e-13).
     "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
                    stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=5,
                    past_action_tokens=False),

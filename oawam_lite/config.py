@@ -231,9 +231,7 @@ PRESETS: dict[str, Config] = {
     # (docs/training.md "The lite recipe"): 20 demos per task recorded with DART-style execution noise,
     # the paper's full-finetuning route for the small trunk, 16 flow-matching draws per sample, L_compose's
     # augmented second forward on 4 of the 16 samples, Stage II as 5 warm-restarted cycles of 2000 updates
-    # (oawam_lite.plan; with the past-action tokens V0 on libero_object fixed init 0-9 got 8/100 after one cycle, 30,
-    # 51 and 55/100 after two, three and four; without them 59 and 65/100 after two and three: docs/training.md)
-    # (make train / oawam train-all).
+    # (oawam_lite.plan; make train / oawam train-all; the learning curves are in docs/training.md).
     # A stated departure from App. B: the lite policy does not read its past actions (past_action_tokens=False,
     # the T-1 tokens stay and carry the zero action). With them it copied its own executed actions in the closed
     # loop (docs/training.md "The past-action tokens: a copycat shortcut"): the same chain trained without them

@@ -103,8 +103,7 @@ def _render_now(env) -> dict:
     for ob in _camera_observables(env):
         ob.set_enabled(True)
     env.cameras = True
-    env.raw._update_observables(force=True)
-    obs = env.observe(refresh=False)
+    obs = env.observe()  # refresh: one forced update of every observable, one render per camera
     _render_off(env)
     return obs
 

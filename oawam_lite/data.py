@@ -112,17 +112,22 @@ def write_demo_file(path: str | Path, episodes: list[dict], attrs: dict) -> Path
     return atomic_write_hdf5(path, fill)
 
 
-def merge_demo_files(parts: list[Path], out: str | Path, attrs: dict) -> Path:
-    """Copy `data/demo_0` of each part file into `out` as demo_0..k-1 (atomic)."""
+def merge_demo_files(parts: list, out: str | Path, attrs: dict) -> Path:
+    """Copy `data/demo_0` of each part file into `out` as demo_0..k-1 (atomic).
+
+    A part may also be `(file, i)`: demo i of a file with several (to extend a task file, its demos first).
+    `out` may be one of the parts: the new file is written beside it and renamed over it only when whole.
+    """
     import h5py
 
     def fill(f):
         data = f.create_group("data")
         total = 0
         for i, p in enumerate(parts):
+            p, j = (p, 0) if isinstance(p, (str, Path)) else p
             with h5py.File(p, "r") as src:
-                src.copy(src["data/demo_0"], data, name=f"demo_{i}")
-                total += int(src["data/demo_0"].attrs["num_samples"])
+                src.copy(src[f"data/demo_{j}"], data, name=f"demo_{i}")
+                total += int(src[f"data/demo_{j}"].attrs["num_samples"])
         for k, v in attrs.items():
             data.attrs[k] = json.dumps(v) if isinstance(v, (list, dict)) else v
         data.attrs["num_demos"] = len(parts)

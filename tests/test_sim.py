@@ -1,5 +1,7 @@
 """LiberoEnv: the obs contract of docs/interfaces.md on a real LIBERO task, bad input, memory."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -153,6 +155,20 @@ def test_debug_demos_layout_and_resume_after_interrupt(tmp_path, monkeypatch):
     assert np.isin(d["seg_names"].index("alphabet_soup_1"), d["agentview_seg"][0])
     # a second run finds everything done and records nothing
     assert demos.generate_suite(cfg, "libero_object", per_task=2, out_dir=tmp_path) == paths and len(written) == 2
+    # asking for more extends the file: its two demos stay first and unchanged, one new demo with a new seed
+    before = [read_demo(paths[0], i)["actions"] for i in range(2)]
+    from oawam_lite.data import DatasetError
+    with pytest.raises(DatasetError, match="seed_base.*mix two seed ranges"):
+        demos.generate_suite(cfg, "libero_object", per_task=3, out_dir=tmp_path, seed=1)
+    assert len(written) == 2 and len(list_demos(tmp_path)) == 2
+    assert demos.generate_suite(cfg, "libero_object", per_task=3, out_dir=tmp_path) == paths and len(written) == 3
+    assert len(list_demos(tmp_path)) == 3 and not (tmp_path / ".parts").exists()
+    for i in range(2):
+        np.testing.assert_array_equal(read_demo(paths[0], i)["actions"], before[i])
+    with h5py.File(paths[0], "r") as f:
+        seeds3 = [int(f[f"data/demo_{i}"].attrs["seed"]) for i in range(3)]
+        assert json.loads(f["data"].attrs["seeds"]) == seeds3 and int(f["data"].attrs["num_demos"]) == 3
+    assert seeds3[:2] == seeds and seeds3[2] > max(seeds)
 
 
 @pytest.mark.sim

@@ -9,7 +9,9 @@ Resuming: each finished demo is first written atomically to
 `<out_dir>/.parts/<task_name>/demo_###.hdf5`; the task file is assembled from the parts
 (again atomically) when all `per_task` exist, then the parts are removed. An interrupted
 run therefore loses at most the episode it was recording; rerunning skips finished task
-files and reuses finished parts.
+files and reuses finished parts. Asking for more demos than a finished task file holds extends it: the
+file's demos are kept first, the new ones continue its seeds, and the longer file replaces it only when
+whole.
 """
 
 from __future__ import annotations
@@ -93,6 +95,21 @@ def _valid_file(path: Path, per_task: int) -> bool:
         return False
 
 
+def _file_attr(path: Path, key: str, default):
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return f["data"].attrs.get(key, default)
+
+
+def _file_demos(path: Path) -> list[tuple[tuple[Path, int], dict]]:
+    """((file, i), demo attributes) of every demo of a task file, in order."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return [((path, i), dict(f[f"data/demo_{i}"].attrs)) for i in range(num_demos(path))]
+
+
 def _part_seeds(parts_dir: Path) -> list[tuple[Path, dict]]:
     """Finished parts (readable) with their attributes; unreadable leftovers are removed."""
     import h5py
@@ -110,23 +127,38 @@ def _part_seeds(parts_dir: Path) -> list[tuple[Path, dict]]:
 
 def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Path, seed: int = 0,
                   env: LiberoEnv | None = None, progress=None) -> Path:
-    """Write `<task_name>_demo.hdf5` with `per_task` successful expert demos (resumable)."""
+    """Write `<task_name>_demo.hdf5` with `per_task` successful expert demos (resumable).
+
+    A file that exists with fewer demos (same preset and seed) is extended: its demos stay first, unchanged,
+    and the new ones continue its seed sequence, so the first k demos of a task are the same whatever
+    `per_task` was asked for (what `train_demos` relies on)."""
     tid, name = resolve_task(suite, task)
     final = out_dir / f"{name}_demo.hdf5"
+    kept: list[tuple[tuple[Path, int], dict]] = []  # demos of an existing, smaller task file: kept first, as they are
     if final.exists():
         if _valid_file(final, per_task):
             if progress is not None:
                 progress.update(per_task)
             return final
-        raise DatasetError(final, "<file>", f"exists but is invalid or has fewer than {per_task} demos; "
-                                            "delete it to regenerate")
+        if not _valid_file(final, 1):
+            raise DatasetError(final, "<file>", "exists but is not a readable demo file; delete it to regenerate")
+        base = _file_attr(final, "seed_base", None)
+        if base is None or int(base) != seed:
+            raise DatasetError(final, "data.attrs['seed_base']", f"is {base}, not this run's seed {seed}: extending "
+                                                                 "the file would mix two seed ranges")
+        made_for = _file_attr(final, "preset", None)
+        if made_for != cfg.name:
+            raise DatasetError(final, "data.attrs['preset']", f"is {made_for!r}, not {cfg.name!r}: a task file is "
+                                                              "extended only with demos of its own preset")
+        kept = _file_demos(final)
     parts_dir = out_dir / ".parts" / name
     parts_dir.mkdir(parents=True, exist_ok=True)
-    done = _part_seeds(parts_dir)
+    done = kept + _part_seeds(parts_dir)
     if progress is not None:
         progress.update(min(len(done), per_task))
     k = 1 + max([int(a["seed"]) - episode_seed(seed, tid, 0) for _, a in done], default=-1)
-    failures = sum(int(a.get("failures_before", 0)) for _, a in done)
+    failures = (int(_file_attr(final, "expert_failures", 0)) if kept else 0) + sum(
+        int(a.get("failures_before", 0)) for _, a in done[len(kept):])
     own_env = env is None
     env = env or LiberoEnv(suite, tid, cfg, cameras=True)
     try:

@@ -75,3 +75,35 @@ def test_timeout_names_the_phase_and_the_unmet_goal():
         assert "unmet: (in alphabet_soup_1 basket_1_contain_region)" in r["reason"]
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_open_drawer_first_pushes_the_bowl_out_from_under_the_drawer():
+    """libero_goal 3, seed 10000: the opened top drawer passes 10 cm above the bowl and covers 3 cm of it, where no
+    top-down grasp fits (the task was 1/20). open_drawer pushes the bowl (picked later in the plan) out of the
+    drawer's sweep first, then opens the drawer: the drawer ends open and the bowl's footprint clear of it."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import ScriptedExpert, _geom_points, collision_geoms, object_points
+
+    env = LiberoEnv("libero_goal", 3, get_config("debug"), cameras=False)
+    try:
+        env.reset(seed=10_000)
+        for _ in range(15):
+            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        ex = ScriptedExpert(env)
+        site = "wooden_cabinet_1_top_region"
+        j, opendir, thresh = ex._drawer(site)
+        assert [o for o, _ in ex._in_sweep(j, opendir, thresh, ["akita_black_bowl_1"])] == ["akita_black_bowl_1"]
+        n = 0
+        for a in ex.open_drawer(site):
+            env.step(a)
+            n += 1
+        assert not ex.failed_reason, ex.failed_reason
+        assert ex._is_open(j, thresh) and n < 250, n
+        m, d = env.sim.model._model, env.sim.data._data
+        drawer = np.concatenate([_geom_points(m, d, g) for g in collision_geoms(m, {m.jnt_bodyid[j]})])
+        bowl = object_points(env, "akita_black_bowl_1")
+        apart = (bowl[:, :2].max(0) < drawer[:, :2].min(0)) | (bowl[:, :2].min(0) > drawer[:, :2].max(0))
+        assert apart.any(), (bowl.min(0), bowl.max(0), drawer.min(0), drawer.max(0))
+    finally:
+        env.close()

@@ -235,6 +235,12 @@ class ScriptedExpert:
         v = d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]
         return float(np.arctan2(v[1], v[0]))
 
+    def _toward_base(self) -> np.ndarray:
+        """Unit xy vector from the grip site towards the robot's base."""
+        m = self.env.sim.model._model
+        v = self.env.sim.data.xpos[m.body(self.env.raw.robots[0].robot_model.root_body).id][:2] - self.ee()[:2]
+        return v / max(np.linalg.norm(v), 1e-9)
+
     def robot_bodies(self) -> set[int]:
         m = self.env.sim.model._model
         return set(body_subtree(m, m.body(self.env.raw.robots[0].robot_model.root_body).id))
@@ -321,10 +327,11 @@ class ScriptedExpert:
                 return
             yield self._action(target, yaw, grip, vmax or self.p.v_max)
 
-    def grip(self, value: float, orient=None) -> Iterator[np.ndarray]:
-        """Close (+1) or open (-1) in place; `orient` as in `_action` (None: hand down, yaw free)."""
+    def grip(self, value: float, orient=None, steps: int | None = None) -> Iterator[np.ndarray]:
+        """Close (+1) or open (-1) in place for `steps` (default `grip_steps`); `orient` as in `_action` (None: hand
+        down, yaw free)."""
         ee = self.ee()
-        for _ in range(self.p.grip_steps):
+        for _ in range(steps or self.p.grip_steps):
             yield self._action(ee, orient, value, 0.3)
 
     # ------------------------------------------------------------ grasp planning
@@ -428,6 +435,15 @@ class ScriptedExpert:
         j, opendir, thresh = self._drawer(site)
         if self._is_open(j, thresh):
             return
+        later = [step[1] for step in self.plan[self.plan.index(("open_drawer", site)) + 1:] if step[0] == "pick_place"]
+        pushed = self._in_sweep(j, opendir, thresh, later)
+        for obj, goal_box in pushed:
+            yield from self.push(obj, f"out of the sweep of {site}", max_steps=120, goal_box=goal_box)
+            if self.failed_reason:
+                return
+        # after a push the step budget is short (libero_goal 3): one approach waypoint fewer, shorter grips, a 1 cm/step
+        # pull. Not the default: on libero_goal 0 (middle drawer) the fast pull lost the handle in 11/20 seeds
+        fast = bool(pushed)
         self.phase = f"open {site}"
         b = m.jnt_bodyid[j]
         geoms = collision_geoms(m, {b})
@@ -439,18 +455,78 @@ class ScriptedExpert:
         r_des = np.stack([np.cross(y_des, z_des), y_des, z_des], axis=1)
         out = c + opendir * 0.10
         yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], c[2] + 0.05)], None, OPEN, max_steps=20)
-        yield from self.move(np.r_[out[:2], c[2] + 0.05], r_des, OPEN, max_steps=60)
-        yield from self.move(out, r_des, OPEN, max_steps=40)
+        if not fast:
+            yield from self.move(np.r_[out[:2], c[2] + 0.05], r_des, OPEN, max_steps=60)
+        yield from self.move(out, r_des, OPEN, max_steps=60 if fast else 40)
         yield from self.move(c - opendir * 0.01, r_des, OPEN, vmax=0.4, max_steps=60)
-        yield from self.grip(CLOSE, r_des)
+        yield from self.grip(CLOSE, r_des, steps=8 if fast else None)
         start = self.ee()
-        for k in range(1, 60):  # pull: the goal slides out along the axis, 5 mm per step
-            yield self._action(start + opendir * min(0.005 * k, 0.2), r_des, CLOSE, 0.5)
+        rate, vmax = (0.01, 1.0) if fast else (0.005, 0.5)
+        for k in range(1, 60):  # pull: the goal slides out along the axis, `rate` m per step
+            yield self._action(start + opendir * min(rate * k, 0.2), r_des, CLOSE, vmax)
             if self._is_open(j, thresh, 0.01):
                 break
-        yield from self.grip(OPEN, r_des)
-        yield from self.move(self.ee() + opendir * 0.06, r_des, OPEN, max_steps=20)
-        yield from self.move(self.ee() + np.r_[0, 0, 0.1], r_des, OPEN, max_steps=20)
+        if fast:
+            yield from self.grip(OPEN, r_des, steps=6)
+            yield from self.move(self.ee() + opendir * 0.06 + np.r_[0, 0, 0.06], r_des, OPEN, max_steps=20)
+        else:
+            yield from self.grip(OPEN, r_des)
+            yield from self.move(self.ee() + opendir * 0.06, r_des, OPEN, max_steps=20)
+            yield from self.move(self.ee() + np.r_[0, 0, 0.1], r_des, OPEN, max_steps=20)
+        # back towards the robot with the hand turning down: rising straight up from a drawer far out in front of
+        # the base (the next travel's first move) can run the arm into its elbow limit (libero_goal 3, seed 10003)
+        yield from self.move(self.ee() + np.r_[0.1 * self._toward_base(), 0.04], None, OPEN, max_steps=20)
+
+    def _in_sweep(self, j: int, opendir: np.ndarray, thresh: float, objects: Sequence[str], margin: float = 0.025):
+        """Those of `objects` (the ones the plan picks later) that opening drawer joint `j` would cover, each with a
+        goal box to push it to first: [(name, (centre (3,), half (3,)))].
+
+        The sweep is the drawer body's collision geometry from its current slide position to the open one (the
+        threshold + 1 cm), in the frame (opening direction, across it). An object in it (footprints overlapping,
+        its bottom below the drawer's top, its top less than a hand's height, 13 cm, under the drawer's bottom) and
+        not riding in the drawer is to be pushed by the shortest shift (16 directions, 1 cm steps up to 25 cm) that
+        takes its footprint `margin` out of the sweep, beside it or in front of it, and keeps it 8 mm clear of the
+        other objects and fixtures. (libero_goal 3: the opened top drawer passes 10 cm above the bowl and covers
+        3 cm of it; no top-down grasp fits under it.)"""
+        m, d, env = self.env.sim.model._model, self.env.sim.data._data, self.env
+        b = m.jnt_bodyid[j]
+        pts = np.concatenate([_geom_points(m, d, g) for g in collision_geoms(m, {b})])
+        q = d.qpos[m.jnt_qposadr[j]]
+        travel = abs(thresh - q) + 0.01
+        u = opendir[:2] / max(np.linalg.norm(opendir[:2]), 1e-9)
+        frame = np.stack([u, [-u[1], u[0]]])  # rows: along the opening, across it
+        now = pts[:, :2] @ frame.T
+        swept = np.concatenate([now, now + [travel, 0.0]])
+        s_lo, s_hi = swept.min(0), swept.max(0)
+        z_lo, z_hi = pts[:, 2].min(), pts[:, 2].max()
+        out = []
+        for obj in objects:
+            op = object_points(env, obj)
+            o2 = op[:, :2] @ frame.T
+            o_lo, o_hi = o2.min(0), o2.max(0)
+            if np.any(o_lo > s_hi) or np.any(o_hi < s_lo) or op[:, 2].min() > z_hi or op[:, 2].max() < z_lo - 0.13:
+                continue
+            c = o2.mean(0)
+            if np.all(c > now.min(0)) and np.all(c < now.max(0)) and op[:, 2].min() > z_lo - 0.01:
+                continue  # it rides in the drawer
+            obst = Obstacles(env, self.robot_bodies() | object_bodies(env, obj), min_top=op[:, 2].min() + 0.005)
+            best = None
+            for dist in np.arange(0.02, 0.255, 0.01):
+                for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+                    sh = dist * np.array([np.cos(ang), np.sin(ang)])  # in the (along, across) frame
+                    lo, hi = o_lo + sh, o_hi + sh
+                    if not (lo[0] > s_hi[0] + margin or lo[1] > s_hi[1] + margin or hi[1] < s_lo[1] - margin):
+                        continue
+                    if obst.clearance(op + np.r_[sh @ frame, 0.0], cap=0.02) >= 0.008:
+                        best = sh
+                        break
+                if best is not None:
+                    break
+            if best is None:
+                continue  # nowhere to push it: open anyway
+            centre, _, _ = xy_frame(op)
+            out.append((obj, (np.r_[centre + best @ frame, op[:, 2].min()], np.array([0.022, 0.022, 0.05]))))
+        return out
 
     def _knob(self, name: str):
         """(hinge joint id, on threshold) of fixture `name`'s turn-on knob (a vertical hinge), or None."""
@@ -512,17 +588,18 @@ class ScriptedExpert:
         c, half = site_box(self.env, target)
         return abs(c[2] + half[2] - pts[:, 2].min()) < 0.02
 
-    def push(self, obj: str, target: str, max_steps: int = 200) -> Iterator[np.ndarray]:
+    def push(self, obj: str, target: str, max_steps: int = 200, goal_box=None) -> Iterator[np.ndarray]:
         """Push `obj` along the table into the `target` region's box with the closed fingers.
 
         Closed loop: each step the pusher aims a little past its contact point on the line from the object's
         current centre to the region's centre, so a sideways drift is corrected by re-aiming. The contact is the
         object's back edge, or, where the hand would hit a fixture there (a cabinet's handles behind a plate), the
         inside of its front rim (fingers down inside a plate). A pusher that loses the object (off the line, or
-        past its contact) lifts, goes round and sets down again (twice at most).
+        past its contact) lifts, goes round and sets down again (twice at most). `goal_box` (centre (3,),
+        half-extents (3,)) replaces the target site's box; `target` then only names the goal in messages.
         """
         env = self.env
-        goal, half = site_box(env, target)
+        goal, half = site_box(env, target) if goal_box is None else goal_box
         self.phase = f"push {obj}"
         resets, contact, z_push, d = -1, None, None, np.zeros(2)
         for _ in range(max_steps):
@@ -542,12 +619,12 @@ class ScriptedExpert:
                 contact, z_push, turn = self._push_contact(obj, pts, c, d)
                 start = c + d * (contact - 0.02)
                 yaw = float(np.arctan2(d[1], d[0])) + turn
-                yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], z1 + 0.05)], yaw, CLOSE, max_steps=20)
+                yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], z1 + 0.05)], None, CLOSE, max_steps=20)
                 yield from self.travel(np.r_[start, z1 + 0.05], yaw, CLOSE)
                 yield from self.move(np.r_[start, z_push], yaw, CLOSE, vmax=0.5, max_steps=40)
                 continue
             yaw = float(np.arctan2(d[1], d[0])) + turn
-            yield self._action(np.r_[c + d * (contact + 0.015), z_push - 0.01], yaw, CLOSE, 0.35)
+            yield self._action(np.r_[c + d * (contact + 0.025), z_push - 0.01], yaw, CLOSE, 0.5)
         else:
             self.failed_reason = f"push of {obj} did not reach {target} in {max_steps} steps"
             return

@@ -168,10 +168,17 @@ def mcnemar_exact(b: int, c: int) -> float:
 PAIR_KEYS = ("suite", "task", "axis", "level", "init_state", "seed", "episode")
 
 
-def paired(a: pd.DataFrame, b: pd.DataFrame) -> dict:
-    """Two sets of rollout rows compared on the episodes both ran (matched on `PAIR_KEYS`): n, each one's
-    successes, the discordant counts (only_a, only_b) and the exact McNemar p-value."""
-    keys = [k for k in PAIR_KEYS if k in a.columns and k in b.columns]
+def paired(a: pd.DataFrame, b: pd.DataFrame, keys: Sequence[str] | None = None) -> dict:
+    """Two sets of rollout rows compared on the episodes both ran (matched on `PAIR_KEYS`, or on `keys`): n,
+    each one's successes, the discordant counts (only_a, only_b) and the exact McNemar p-value.
+
+    `keys` pairs two inference settings of the same init states, whose rows differ in `axis` (e.g. `replan8`
+    against `none`) and therefore in the episode seed: `keys=("suite", "task", "level", "init_state")`."""
+    if keys is not None:
+        missing = [k for k in keys if k not in a.columns or k not in b.columns]
+        if missing:
+            raise ValueError(f"paired: keys {missing} are not columns of both row sets")
+    keys = [k for k in (PAIR_KEYS if keys is None else keys) if k in a.columns and k in b.columns]
     for name, df in (("first", a), ("second", b)):
         if df.duplicated(keys).any():
             raise ValueError(f"paired: the {name} rows hold an episode twice (keys {keys})")

@@ -174,11 +174,13 @@ def paired(a: pd.DataFrame, b: pd.DataFrame, keys: Sequence[str] | None = None) 
 
     `keys` pairs two inference settings of the same init states, whose rows differ in `axis` (e.g. `replan8`
     against `none`) and therefore in the episode seed: `keys=("suite", "task", "level", "init_state")`."""
-    if keys is not None:
+    if keys is None:
+        keys = [k for k in PAIR_KEYS if k in a.columns and k in b.columns]
+    else:
+        keys = list(keys)
         missing = [k for k in keys if k not in a.columns or k not in b.columns]
         if missing:
             raise ValueError(f"paired: keys {missing} are not columns of both row sets")
-    keys = [k for k in (PAIR_KEYS if keys is None else keys) if k in a.columns and k in b.columns]
     for name, df in (("first", a), ("second", b)):
         if df.duplicated(keys).any():
             raise ValueError(f"paired: the {name} rows hold an episode twice (keys {keys})")

@@ -95,19 +95,13 @@ def _valid_file(path: Path, per_task: int) -> bool:
         return False
 
 
-def _file_attr(path: Path, key: str, default):
+def _file_contents(path: Path) -> tuple[dict, list[tuple[tuple[Path, int], dict]]]:
+    """A task file's `data` attributes and ((file, i), demo attributes) of each of its demos, in order."""
     import h5py
 
+    n = num_demos(path)
     with h5py.File(path, "r") as f:
-        return f["data"].attrs.get(key, default)
-
-
-def _file_demos(path: Path) -> list[tuple[tuple[Path, int], dict]]:
-    """((file, i), demo attributes) of every demo of a task file, in order."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        return [((path, i), dict(f[f"data/demo_{i}"].attrs)) for i in range(num_demos(path))]
+        return dict(f["data"].attrs), [((path, i), dict(f[f"data/demo_{i}"].attrs)) for i in range(n)]
 
 
 def _part_seeds(parts_dir: Path) -> list[tuple[Path, dict]]:
@@ -135,6 +129,7 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
     tid, name = resolve_task(suite, task)
     final = out_dir / f"{name}_demo.hdf5"
     kept: list[tuple[tuple[Path, int], dict]] = []  # demos of an existing, smaller task file: kept first, as they are
+    kept_failures = 0
     if final.exists():
         if _valid_file(final, per_task):
             if progress is not None:
@@ -142,23 +137,23 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
             return final
         if not _valid_file(final, 1):
             raise DatasetError(final, "<file>", "exists but is not a readable demo file; delete it to regenerate")
-        base = _file_attr(final, "seed_base", None)
+        file_attrs, kept = _file_contents(final)
+        base = file_attrs.get("seed_base")
         if base is None or int(base) != seed:
             raise DatasetError(final, "data.attrs['seed_base']", f"is {base}, not this run's seed {seed}: extending "
                                                                  "the file would mix two seed ranges")
-        made_for = _file_attr(final, "preset", None)
+        made_for = file_attrs.get("preset")
         if made_for != cfg.name:
             raise DatasetError(final, "data.attrs['preset']", f"is {made_for!r}, not {cfg.name!r}: a task file is "
                                                               "extended only with demos of its own preset")
-        kept = _file_demos(final)
+        kept_failures = int(file_attrs.get("expert_failures", 0))
     parts_dir = out_dir / ".parts" / name
     parts_dir.mkdir(parents=True, exist_ok=True)
     done = kept + _part_seeds(parts_dir)
     if progress is not None:
         progress.update(min(len(done), per_task))
     k = 1 + max([int(a["seed"]) - episode_seed(seed, tid, 0) for _, a in done], default=-1)
-    failures = (int(_file_attr(final, "expert_failures", 0)) if kept else 0) + sum(
-        int(a.get("failures_before", 0)) for _, a in done[len(kept):])
+    failures = kept_failures + sum(int(a.get("failures_before", 0)) for _, a in done[len(kept):])
     own_env = env is None
     env = env or LiberoEnv(suite, tid, cfg, cameras=True)
     try:

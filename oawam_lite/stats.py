@@ -17,6 +17,7 @@ numpy and the standard library only; scipy is imported inside the t-distribution
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -185,6 +186,12 @@ def paired(a: pd.DataFrame, b: pd.DataFrame, keys: Sequence[str] | None = None) 
         if df.duplicated(keys).any():
             raise ValueError(f"paired: the {name} rows hold an episode twice (keys {keys})")
     m = a[keys + ["success"]].merge(b[keys + ["success"]], on=keys, suffixes=("_a", "_b"))
+    if len(m) == 0 and len(a) and len(b):  # n = 0 reads like 'no difference' (p = 1); say why instead
+        differ = [k for k in keys if set(a[k]).isdisjoint(set(b[k]))]
+        warnings.warn(f"paired: no episode of the first rows matches one of the second on {keys}"
+                      + (f" (no common value of {differ})" if differ else "")
+                      + "; two inference settings of the same init states pair on "
+                        "keys=('suite', 'task', 'level', 'init_state')", stacklevel=2)
     sa, sb = m["success_a"].astype(bool), m["success_b"].astype(bool)
     only_a, only_b = int((sa & ~sb).sum()), int((~sa & sb).sum())
     return dict(n=len(m), k_a=int(sa.sum()), k_b=int(sb.sum()), only_a=only_a, only_b=only_b,

@@ -443,7 +443,8 @@ def test_paired_comparison_matches_episodes_and_gives_the_exact_mcnemar_p():
         paired(pd.concat([a, a]), b)
     # two inference settings of the same init states: another axis (and seed) pairs nothing unless keys say so
     b2 = b.assign(axis="replan8", seed=7)
-    assert paired(a, b2)["n"] == 0
+    with pytest.warns(UserWarning, match=r"no common value of \['axis', 'seed'\]"):
+        assert paired(a, b2)["n"] == 0
     r2 = paired(a, b2, keys=("suite", "task", "level", "init_state"))
     assert (r2["n"], r2["only_a"], r2["only_b"]) == (4, 2, 1)
     with pytest.raises(ValueError, match="not columns of both"):

@@ -119,6 +119,14 @@ def _part_seeds(parts_dir: Path) -> list[tuple[Path, dict]]:
     return out
 
 
+def _already_there(progress, n: int) -> None:
+    """Take demos that exist already out of the bar's total, so that its rate and time left are those of the
+    demos still to make (counted as done, they arrived in no time and made the estimate far too short)."""
+    if progress is not None and n:
+        progress.total -= n
+        progress.refresh()
+
+
 def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Path, seed: int = 0,
                   env: LiberoEnv | None = None, progress=None) -> Path:
     """Write `<task_name>_demo.hdf5` with `per_task` successful expert demos (resumable).
@@ -132,8 +140,7 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
     kept_failures = 0
     if final.exists():
         if _valid_file(final, per_task):
-            if progress is not None:
-                progress.update(per_task)
+            _already_there(progress, per_task)
             return final
         if not _valid_file(final, 1):
             raise DatasetError(final, "<file>", "exists but is not a readable demo file; delete it to regenerate")
@@ -150,8 +157,7 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
     parts_dir = out_dir / ".parts" / name
     parts_dir.mkdir(parents=True, exist_ok=True)
     done = kept + _part_seeds(parts_dir)
-    if progress is not None:
-        progress.update(min(len(done), per_task))
+    _already_there(progress, min(len(done), per_task))
     k = 1 + max([int(a["seed"]) - episode_seed(seed, tid, 0) for _, a in done], default=-1)
     failures = kept_failures + sum(int(a.get("failures_before", 0)) for _, a in done[len(kept):])
     own_env = env is None
@@ -210,7 +216,7 @@ def generate_suite(cfg: Config, suite: str, per_task: int, tasks=None, out_dir: 
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     paths = []
-    with tqdm(total=per_task * len(ids), desc=f"demos {suite}", unit="demo") as bar:
+    with tqdm(total=per_task * len(ids), desc=f"demos {suite} (to make)", unit="demo") as bar:
         for tid in ids:
             paths.append(generate_task(cfg, suite, tid, per_task, out_dir, seed=seed, progress=bar))
     size = sum(p.stat().st_size for p in paths)

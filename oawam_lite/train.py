@@ -482,6 +482,12 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         elif steps != prev_meta["total_steps"]:
             raise TrainError(f"--resume: checkpoint '{out_dir}' was a {prev_meta['total_steps']}-step run; "
                              f"--steps {steps} would change its schedule")
+        from .plan import recipe_drift  # plan imports train lazily; here the other way round
+
+        drift = recipe_drift(prev_meta, cfg)
+        if drift:  # resuming would finish one schedule with another recipe's settings (e.g. a forgotten --set)
+            raise TrainError(f"--resume: checkpoint '{out_dir}' was trained with another recipe than this run: "
+                             f"{'; '.join(drift[:4])}; resume with the same settings or train into a new folder")
     if not isinstance(total, int) or isinstance(total, bool) or total <= 0:
         raise TrainError(f"step count must be a positive int, got {total!r} "
                          f"({'--steps' if steps is not None else f'cfg.steps[{stage}]'})")

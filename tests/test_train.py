@@ -237,6 +237,9 @@ def test_bad_input_gives_clear_errors_and_leaves_checkpoints_untouched(ds, chain
         train(cfg, out_dir=existing, resume=True, dataset=other, progress=False)
     with pytest.raises(TrainError, match="would change its schedule"):
         train(cfg, steps=7, out_dir=existing, resume=True, dataset=ds, progress=False)
+    with pytest.raises(TrainError, match="another recipe than this run: lr: checkpoint"):
+        train(dataclasses.replace(cfg, lr=tuple(2 * x for x in cfg.lr)), out_dir=existing, resume=True, dataset=ds,
+              progress=False)
     with pytest.raises(ckpt.CheckpointError, match="stage=2 but this run has stage=1"):
         train(get_config("debug", stage=1), out_dir=existing, resume=True, dataset=ds, progress=False)
     with pytest.raises(FileNotFoundError, match="no checkpoint to resume"):

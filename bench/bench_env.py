@@ -6,6 +6,9 @@ Run: `oawam bench env` or `.venv/bin/python bench/bench_env.py [--steps 30] [--s
 `--episode [--checkpoint data/checkpoints/lite_V0_stage2]`: the episode as `oawam eval` runs it (lazy
 rendering), profiled into physics (env steps), renders, perception and the model, then the same actions
 replayed in a fresh env with every camera off (physics only); prints episode / physics-only.
+`--mesh-grid K` adds the same measurements with the visual meshes on a K mm grid
+(`sim.env.simplify_visual_meshes`): a third row of ms/step, and a second profiled episode (the policy may act
+differently on the changed pixels, so each episode's physics is replayed from its own actions).
 The same env, task and actions are used for both settings; one render env per process,
 so the first is closed before the second is built.
 """
@@ -21,9 +24,10 @@ from oawam_lite.config import get_config
 from oawam_lite.sim.env import LiberoEnv
 
 
-def ms_per_step(fast: bool, steps: int, size: int, suite: str, task: int) -> float:
+def ms_per_step(fast: bool, steps: int, size: int, suite: str, task: int, mesh_grid_mm: float = 0.0) -> float:
     """ms per env step (physics + 3 renders) for one render setting."""
-    env = LiberoEnv(suite, task, get_config("lite"), fast_render=fast, camera_size=size)
+    env = LiberoEnv(suite, task, get_config("lite", mesh_grid_mm=float(mesh_grid_mm)), fast_render=fast,
+                    camera_size=size)
     try:
         env.reset(seed=0)
         rng = np.random.default_rng(0)
@@ -55,7 +59,9 @@ def _timed(obj, name: str, acc: dict, key: str, record: list | None = None):
     return fn
 
 
-def episode_profile(checkpoint: str, suite: str, task: int, init_state: int) -> None:
+def episode_profile(checkpoint: str, suite: str, task: int, init_state: int,
+                    mesh_grid_mm: int | None = None) -> tuple[float, float]:
+    """Profile one episode (printed); returns (episode wall, the same actions' physics alone) in seconds."""
     import torch
 
     from oawam_lite import evaluate as ev
@@ -64,7 +70,7 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int) -> 
 
     torch.set_num_threads(1)
     policy = load_policy(checkpoint)
-    env = ev._make_env(suite, task, policy.cfg, "none", 0, 0)
+    env = ev._make_env(suite, task, policy.cfg, "none", 0, 0, mesh_grid_mm)
     acc: dict[str, float] = {}
     actions: list[np.ndarray] = []
     seed = ev.episode_seed(0, suite, task, "none", 0, init_state)
@@ -98,13 +104,15 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int) -> 
     model = acc.pop("query") - acc.get("perception (VQ tokens, masks, slot features)", 0.0)
     acc["model (sequence build, trunk, Euler head)"] = model
     acc.pop("select")
+    grid = f"visual meshes on a {mesh_grid_mm} mm grid" if mesh_grid_mm else "LIBERO's meshes"
     print(f"{suite} task {task} init state {init_state}: {r['steps']} steps, success {r['success']}, "
-          f"checkpoint {checkpoint}")
+          f"checkpoint {checkpoint}, {grid}")
     for k, v in acc.items():
         print(f"  {k:<66} {v:7.2f} s  {100 * v / wall:5.1f}%")
     print(f"  {'other (queue, bookkeeping)':<66} {wall - sum(acc.values()):7.2f} s")
     print(f"episode wall {wall:.2f} s; the same episode's physics alone {physics:.2f} s; "
           f"ratio episode / physics-only: {wall / physics:.2f}x")
+    return wall, physics
 
 
 def main() -> None:
@@ -116,9 +124,15 @@ def main() -> None:
     ap.add_argument("--episode", action="store_true", help="profile one closed-loop episode against its physics")
     ap.add_argument("--checkpoint", default="data/checkpoints/lite_V0_stage2")
     ap.add_argument("--init-state", type=int, default=0)
+    ap.add_argument("--mesh-grid", type=int, default=None, help="also measure the visual meshes on a K mm grid")
     a, _ = ap.parse_known_args()  # `oawam bench env` passes its own argv through
     if a.episode:
-        episode_profile(a.checkpoint, a.suite, a.task, a.init_state)
+        rows = [("LIBERO's meshes", *episode_profile(a.checkpoint, a.suite, a.task, a.init_state))]
+        if a.mesh_grid:
+            rows.append((f"meshes on a {a.mesh_grid} mm grid",
+                         *episode_profile(a.checkpoint, a.suite, a.task, a.init_state, a.mesh_grid)))
+            for name, wall, physics in rows:
+                print(f"{name:<28} episode {wall:6.2f} s, physics alone {physics:6.2f} s: {wall / physics:.2f}x")
         return
     default = ms_per_step(False, a.steps, a.size, a.suite, a.task)
     fast = ms_per_step(True, a.steps, a.size, a.suite, a.task)
@@ -126,6 +140,9 @@ def main() -> None:
     print(f"default rendering: {default:7.1f} ms/step")
     print(f"fast rendering:    {fast:7.1f} ms/step  (reflection, shadows, anti-aliasing off)")
     print(f"ratio default/fast: {default / fast:.2f}x")
+    if a.mesh_grid:
+        grid = ms_per_step(True, a.steps, a.size, a.suite, a.task, a.mesh_grid)
+        print(f"fast + {a.mesh_grid} mm mesh grid: {grid:7.1f} ms/step; ratio fast/grid: {fast / grid:.2f}x")
 
 
 if __name__ == "__main__":

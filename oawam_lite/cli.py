@@ -101,7 +101,7 @@ def _cmd_eval(a: argparse.Namespace) -> None:
     evaluate(Path(a.checkpoint), suite=a.suite, axis=a.axis, levels=_ints(a.levels), episodes=a.episodes,
              seeds=_ints(a.seeds) or [0], tasks=_ints(a.tasks), workers=a.workers, out_csv=Path(a.out),
              video=a.video, init_from=a.init_from, replan=a.replan,
-             euler_steps=a.euler_steps)
+             euler_steps=a.euler_steps, mesh_grid_mm=a.mesh_grid)
 
 
 def _cmd_eval_plan(a: argparse.Namespace) -> None:
@@ -206,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="query the model every K steps (default: the chunk length, 16); rows get axis 'replan<K>'")
     s.add_argument("--euler-steps", type=int, default=None,
                    help="Euler steps of the action head (default: the checkpoint's, 4); rows get axis 'euler<K>'")
+    s.add_argument("--mesh-grid", type=int, default=None,
+                   help="render the visual meshes on a K mm grid (a render-cost study; default: the checkpoint's, 0 = "
+                        "LIBERO's meshes); rows get axis 'mesh<K>'")
     s.set_defaults(fn=_cmd_eval)
 
     s = sub.add_parser("eval-plan", help="run an evaluation plan of the shipped checkpoints (oawam_lite.evalplan; "

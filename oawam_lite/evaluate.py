@@ -33,6 +33,8 @@ are inside functions.
 
 from __future__ import annotations
 
+import dataclasses
+
 import hashlib
 import os
 import time
@@ -213,9 +215,11 @@ def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | N
     return policy
 
 
-def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int):
+def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int, mesh_grid_mm: int | None = None):
     from .sim.env import LiberoEnv
 
+    if mesh_grid_mm is not None:  # a render-cost study: the visual meshes on a grid (sim.env.simplify_visual_meshes)
+        cfg = dataclasses.replace(cfg, mesh_grid_mm=float(mesh_grid_mm))
     env = LiberoEnv(suite, task, cfg, wrist=False)  # the policy reads agentview RGB + masks, not the wrist view
     if axis != "none":
         from .sim import perturb
@@ -232,7 +236,8 @@ def _run_job(job: dict) -> list[dict]:
     torch.set_num_threads(1)
     policy = _policy_for(job["checkpoint"], job.get("replan"), job.get("euler_steps"))
     rows = []
-    env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"])
+    env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"],
+                    job.get("mesh_grid_mm"))
     starts = job.get("starts")  # the training demos' initial states (init_from="demos"), else None
     try:
         for i, (seed, ep) in enumerate(job["episodes"]):
@@ -383,7 +388,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
              episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
              out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
              max_steps: int | None = None, init_from: str = "fixed", replan: int | None = None,
-             euler_steps: int | None = None):
+             euler_steps: int | None = None, mesh_grid_mm: int | None = None):
     """Closed-loop rollouts of `checkpoint` on `suite`; appends one row per episode to `out_csv`.
 
     For each task (default: the first `cfg.tasks_per_suite` tasks of the suite, those the preset trains on),
@@ -396,7 +401,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     axis `demo_init` so that no table mixes them with the LIBERO protocol's rows. `replan` queries the model
     every `replan` steps instead of every `cfg.chunk` (an inference-setting study, unperturbed episodes only);
     rows with a `replan` other than the chunk carry axis `replan<k>`, again kept out of every table; likewise
-    `euler_steps` (the action head's Euler steps, default `cfg.euler_steps` = 4): axis `euler<k>`.
+    `euler_steps` (the action head's Euler steps, default `cfg.euler_steps` = 4): axis `euler<k>`; and
+    `mesh_grid_mm` (render the visual meshes on a grid of k mm, `sim.env.simplify_visual_meshes`, default the
+    checkpoint's `mesh_grid_mm`, 0 = LIBERO's meshes): axis `mesh<k>`.
     """
     if init_from not in ("fixed", "demos"):
         raise ValueError(f"init_from must be 'fixed' (LIBERO's init states) or 'demos', got '{init_from}'")
@@ -424,7 +431,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     tags = [t for t in (
         _study_tag("replan", "replan", replan, chunk, chunk, f"in 1..{chunk} (the checkpoint's chunk length)",
                    axis, init_from),
-        _study_tag("euler_steps", "euler", euler_steps, n_euler, None, "a positive int", axis, init_from)) if t]
+        _study_tag("euler_steps", "euler", euler_steps, n_euler, None, "a positive int", axis, init_from),
+        _study_tag("mesh_grid_mm", "mesh", mesh_grid_mm, int(recorded.get("mesh_grid_mm", 0)), None,
+                   "a positive int (mm)", axis, init_from)) if t]
     if tags:
         row_axis = "_".join(tags)
     done = _done_episodes(out_csv, sha)
@@ -443,7 +452,8 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
                     jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite,
                                      task=t, axis=axis, level=lv, seed=s, episodes=part, n_init=n_init,
                                      max_steps=limit, video=None, weights_sha256=sha, starts=starts,
-                                     row_axis=row_axis, replan=replan, euler_steps=euler_steps))
+                                     row_axis=row_axis, replan=replan, euler_steps=euler_steps,
+                                     mesh_grid_mm=mesh_grid_mm))
     n_all = len(tasks) * len(levels) * len(seeds) * episodes
     if n_todo < n_all:
         print(f"[eval] {n_all - n_todo} of {n_all} episodes of these weights are already in {out_csv}: "

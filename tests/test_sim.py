@@ -187,3 +187,36 @@ def test_sampled_reset_depends_on_the_seed_alone():
             np.testing.assert_allclose(again["object_poses"][name], pose, atol=1e-9, err_msg=name)
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_mesh_grid_changes_the_render_only():
+    """`mesh_grid_mm` (sim.env.simplify_visual_meshes): fewer triangles, a nearly unchanged image and masks, and
+    exactly the same physics for the same actions (only visual-only meshes are touched)."""
+    import dataclasses
+
+    from oawam_lite.sim.env import LiberoEnv
+
+    runs = {}
+    for grid in (0.0, 4.0):
+        env = LiberoEnv("libero_object", 0, dataclasses.replace(get_config("lite"), mesh_grid_mm=grid), wrist=False)
+        try:
+            obs = env.reset(init_state=0)
+            states, frames = [env.sim.data.qpos.copy()], [(obs["agentview_rgb"], obs["seg"])]
+            for k in range(8):
+                obs, *_ = env.step(np.array([0.3, -0.2, 0.5 - 0.1 * k, 0, 0, 0, 1.0 if k > 4 else -1.0]))
+                states.append(env.sim.data.qpos.copy())
+                frames.append((obs["agentview_rgb"], obs["seg"]))
+            runs[grid] = (env.mesh_triangles, np.stack(states), frames)
+        finally:
+            env.close()
+    assert runs[0.0][0] == (0, 0)  # grid 0: LIBERO's meshes, nothing touched
+    before, after = runs[4.0][0]
+    assert before > 100_000 and after < before / 2
+    np.testing.assert_array_equal(runs[0.0][1], runs[4.0][1])  # the physics did not see the grid
+    for (rgb0, seg0), (rgb4, seg4) in zip(runs[0.0][2], runs[4.0][2]):
+        d = np.abs(rgb0.astype(int) - rgb4.astype(int))
+        assert 0 < d.mean() < 3.0  # the image moved, a little (mean under 3 of 255 levels)
+        assert (seg0 == seg4).mean() > 0.99
+    with pytest.raises(ValueError, match="mesh_grid_mm"):
+        get_config("lite", mesh_grid_mm=-1.0)

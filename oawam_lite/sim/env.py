@@ -138,13 +138,59 @@ def set_fast_render(env, fast: bool) -> None:
         ctx._set_mujoco_context_and_buffers()
 
 
+def simplify_visual_meshes(env, grid_mm: float) -> tuple[int, int]:
+    """Snap the vertices of every visual-only mesh (no geom using it collides) to a grid of `grid_mm` mm, in
+    place, and drop the triangles that collapse; returns (triangles before, after) over those meshes.
+
+    Each mesh keeps its own vertices: a cell's vertices all become its first one, so no vertex is moved off
+    the surface by more than the cell's diagonal, and every kept corner keeps its normal and texture
+    coordinate. Only the rendering changes (the meshes are uploaded again to the offscreen context); the
+    collision geoms, and so the physics and the success check, are untouched. At 64 px a pixel spans ~1.5 cm
+    of the table, so a 4 mm grid moves the image little (docs/evaluation.md has the measured cost and
+    pixel change)."""
+    import mujoco
+
+    if grid_mm <= 0:
+        return 0, 0
+    sim = env.sim
+    m = sim.model._model
+    ctx = sim._render_context_offscreen
+    users: dict[int, list[int]] = {}
+    for g in range(m.ngeom):
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            users.setdefault(int(m.geom_dataid[g]), []).append(g)
+    before = after = 0
+    cell = float(grid_mm) / 1000.0
+    for mesh, geoms in sorted(users.items()):
+        if any(m.geom_contype[g] or m.geom_conaffinity[g] for g in geoms):
+            continue  # a mesh some colliding geom uses: left exactly as it is
+        fa, n = int(m.mesh_faceadr[mesh]), int(m.mesh_facenum[mesh])
+        va, nv = int(m.mesh_vertadr[mesh]), int(m.mesh_vertnum[mesh])
+        faces = np.array(m.mesh_face[fa:fa + n])
+        _, first, inv = np.unique(np.floor(m.mesh_vert[va:va + nv] / cell).astype(np.int64), axis=0,
+                                  return_index=True, return_inverse=True)
+        snapped = first[inv.ravel()][faces]
+        keep = ((snapped[:, 0] != snapped[:, 1]) & (snapped[:, 1] != snapped[:, 2])
+                & (snapped[:, 0] != snapped[:, 2]))
+        k = int(keep.sum())
+        for arr, new in ((m.mesh_face, snapped), (m.mesh_facenormal, np.array(m.mesh_facenormal[fa:fa + n])),
+                         (m.mesh_facetexcoord, np.array(m.mesh_facetexcoord[fa:fa + n]))):
+            arr[fa:fa + k] = new[keep]
+        m.mesh_facenum[mesh] = k
+        if ctx is not None:
+            mujoco.mjr_uploadMesh(m, ctx.con, mesh)
+        before, after = before + n, after + k
+    return before, after
+
+
 # ---------------------------------------------------------------------------------- the env
 class LiberoEnv:
     """One LIBERO task, offscreen. See the module docstring for the observation dict.
 
     Args:
         suite, task: a suite of `config.SUITES` and a task index (0..9) or name.
-        cfg: the preset; `cfg.camera_size` sizes both cameras, `cfg.fast_render` the render settings.
+        cfg: the preset; `cfg.camera_size` sizes both cameras, `cfg.fast_render` the render settings,
+            `cfg.mesh_grid_mm` the visual meshes' grid (`simplify_visual_meshes`; 0 = LIBERO's meshes).
         cameras: render agentview + wrist (+ agentview segmentation); False = state only (fast).
         fast_render: override `cfg.fast_render`.
         camera_size: override `cfg.camera_size`.
@@ -213,8 +259,10 @@ class LiberoEnv:
             kw.pop("has_offscreen_renderer")
             self._env = ControlEnv(has_renderer=False, has_offscreen_renderer=False, **kw)
         self.instruction = self._env.language_instruction
+        self.mesh_triangles = (0, 0)  # visual-mesh triangles (before, after) the grid; (0, 0) = LIBERO's meshes
         if self.cameras:
             set_fast_render(self.raw, self.fast_render)
+            self.mesh_triangles = simplify_visual_meshes(self.raw, self.cfg.mesh_grid_mm)
         self._refresh_names()
 
     def _refresh_names(self) -> None:

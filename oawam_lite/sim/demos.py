@@ -16,6 +16,7 @@ whole.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
@@ -84,7 +85,6 @@ def file_attributes(env: LiberoEnv, cfg: Config) -> dict:
         macros_image_convention="upright",  # the kit stores frames upright; LIBERO's own files say "opengl"
         suite=env.suite, task_name=env.task_name, task_id=env.task_id, instruction=env.instruction,
         preset=cfg.name, camera_size=env.camera_size, fast_render=env.fast_render,
-        mesh_grid_mm=float(cfg.mesh_grid_mm),
     )
 
 
@@ -154,10 +154,6 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
         if made_for != cfg.name:
             raise DatasetError(final, "data.attrs['preset']", f"is {made_for!r}, not {cfg.name!r}: a task file is "
                                                               "extended only with demos of its own preset")
-        grid = float(file_attrs.get("mesh_grid_mm", 0.0))  # files from before the field: LIBERO's meshes
-        if grid != float(cfg.mesh_grid_mm):
-            raise DatasetError(final, "data.attrs['mesh_grid_mm']", f"is {grid}, not this run's {cfg.mesh_grid_mm}: "
-                                                                     "one file's frames are rendered one way")
         kept_failures = int(file_attrs.get("expert_failures", 0))
     parts_dir = out_dir / ".parts" / name
     parts_dir.mkdir(parents=True, exist_ok=True)
@@ -166,7 +162,8 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
     k = 1 + max([int(a["seed"]) - episode_seed(seed, tid, 0) for _, a in done], default=-1)
     failures = kept_failures + sum(int(a.get("failures_before", 0)) for _, a in done[len(kept):])
     own_env = env is None
-    env = env or LiberoEnv(suite, tid, cfg, cameras=True)
+    # demonstrations are the data: always LIBERO's meshes (mesh_grid_mm is a cost setting of closed-loop rollouts)
+    env = env or LiberoEnv(suite, tid, dataclasses.replace(cfg, mesh_grid_mm=0.0), cameras=True)
     try:
         attrs = file_attributes(env, cfg)
         fails_here = 0

@@ -214,3 +214,37 @@ def plot_swap_trajectories(tr: pd.DataFrame, path: Path) -> Path | None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
+
+
+# ---- the learning curves of docs/training.md ---------------------------------------------------------------------
+def plot_learning_curves(panels: dict[str, dict[str, list[tuple[float, pd.DataFrame]]]], path: Path) -> pd.DataFrame:
+    """One panel per {x-axis label: {curve label: [(x, rollout rows of that point), ...]}}: success (%) of each
+    point's rows with its 95% Wilson interval. Writes the PNG at `path`; returns the points drawn (panel, curve, x,
+    k, n, pct, lo, hi) so that a reader (and a test) sees the numbers behind each marker."""
+    rows = []
+    fig = _figure(figsize=(5 * len(panels), 3.6))
+    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    for ax, (xlabel, curves) in zip(axes, panels.items()):
+        for label, points in curves.items():
+            pts = sorted((float(x), rate_of(df)) for x, df in points)
+            if not pts or any(r.n == 0 for _, r in pts):
+                raise ValueError(f"plot_learning_curves: curve '{label}' of panel '{xlabel}' has a point without rows")
+            xs = [x for x, _ in pts]
+            p = np.array([r.pct for _, r in pts])
+            err = np.array([[r.pct - 100 * r.lo for _, r in pts], [100 * r.hi - r.pct for _, r in pts]])
+            ns = sorted({r.n for _, r in pts})
+            ax.errorbar(xs, p, yerr=err, marker="o", capsize=3, label=f"{label} (n={'/'.join(map(str, ns))} per point)")
+            for x, r in pts:
+                ax.annotate(f"{r.k}/{r.n}", (x, r.pct), textcoords="offset points", xytext=(4, -11), fontsize=7)
+                rows.append(dict(panel=xlabel, curve=label, x=x, k=r.k, n=r.n, pct=round(r.pct, 1),
+                                 lo=round(100 * r.lo, 1), hi=round(100 * r.hi, 1)))
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("closed-loop success (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Learning curves of the lite V0 (95% Wilson intervals)", fontsize=10)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return pd.DataFrame(rows)

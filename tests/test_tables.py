@@ -449,3 +449,19 @@ def test_paired_comparison_matches_episodes_and_gives_the_exact_mcnemar_p():
     assert (r2["n"], r2["only_a"], r2["only_b"]) == (4, 2, 1)
     with pytest.raises(ValueError, match="not columns of both"):
         paired(a, b2, keys=("suite", "camera"))
+
+
+def test_learning_curves_plot_the_rates_of_their_rows(tmp_path):
+    from oawam_lite.plots import plot_learning_curves
+
+    def rows(k, n):
+        return pd.DataFrame(dict(success=[True] * k + [False] * (n - k)))
+
+    pts = plot_learning_curves({"Stage-II updates": {"V0": [(4000, rows(59, 100)), (2000, rows(30, 100))]},
+                                "demos per task": {"V0": [(10, rows(4, 10))]}}, tmp_path / "lc.png")
+    assert (tmp_path / "lc.png").stat().st_size > 1000
+    first = pts[pts["panel"] == "Stage-II updates"]
+    assert list(first["x"]) == [2000, 4000] and list(first["k"]) == [30, 59]  # sorted by x, counts from the rows
+    assert pts.iloc[-1][["k", "n", "pct"]].tolist() == [4, 10, 40.0] and pts.iloc[-1]["lo"] < 40 < pts.iloc[-1]["hi"]
+    with pytest.raises(ValueError, match="point without rows"):
+        plot_learning_curves({"u": {"V0": [(1, rows(0, 0))]}}, tmp_path / "x.png")

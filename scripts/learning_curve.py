@@ -1,0 +1,73 @@
+"""The learning curves of docs/training.md from the saved rollout rows: closed-loop success of the lite V0 against
+Stage-II updates (the preset's chain, 20 demos per task) and against the demos per task (two Stage-II cycles,
+4000 updates). Every point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read
+from the row file named below and checked against the checkpoint's weights sha256; a point whose file is not
+there yet is left out and said so.
+
+Run: `.venv/bin/python scripts/learning_curve.py [--out docs/plots/learning_curve.png]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from oawam_lite.plots import plot_learning_curves  # noqa: E402
+
+R = REPO / "data" / "results"
+C = REPO / "data" / "checkpoints"
+UPDATES = "Stage-II updates (20 demos per task)"
+DEMOS = "demos per task (4000 Stage-II updates)"
+# (panel, curve, x, row file, checkpoint folder whose weights the rows must carry)
+POINTS = [
+    (UPDATES, "V0", 2000, R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv", C / "lite_V0_stage2"),
+    (UPDATES, "V0", 4000, R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv", C / "lite_V0_stage2_x2"),
+    (UPDATES, "V0", 6000, R / "learning_curve/eval_V0_nopast_6000upd_libero_object.csv", C / "lite_V0_stage2_x3"),
+    (UPDATES, "V0", 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
+    (UPDATES, "V0", 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
+    (DEMOS, "V0", 10, R / "learning_curve/eval_V0_demos10_4000upd_libero_object.csv",
+     C / "study_demos10/lite_V0_stage2_x2"),
+    (DEMOS, "V0", 20, R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv", C / "lite_V0_stage2_x2"),
+    (DEMOS, "V0", 50, R / "learning_curve/eval_V0_demos50_4000upd_libero_object.csv",
+     C / "demos50/lite_V0_stage2_x2"),
+]
+
+
+def _rows(path: Path, checkpoint: Path) -> pd.DataFrame | None:
+    if not path.is_file():
+        return None
+    df = pd.read_csv(path)
+    df = df[(df["axis"] == "none") & (df["init_state"] < 10)]
+    meta = checkpoint / "meta.json"
+    if meta.is_file():  # rows of other weights (a file holding several runs) are not this point's
+        df = df[df["weights_sha256"] == json.loads(meta.read_text())["weights_sha256"]]
+    if len(df) != 100 or df.duplicated(["task", "init_state"]).any():
+        raise ValueError(f"{path}: expected the 100 episodes of init states 0-9 x 10 tasks, found {len(df)}")
+    return df
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(REPO / "docs" / "plots" / "learning_curve.png"))
+    a = ap.parse_args()
+    panels: dict = {}
+    for panel, curve, x, path, ck in POINTS:
+        df = _rows(path, ck)
+        if df is None:
+            print(f"left out: {panel}, x = {x} (no rows at {path.relative_to(REPO)} yet)")
+            continue
+        panels.setdefault(panel, {}).setdefault(curve, []).append((x, df))
+    pts = plot_learning_curves(panels, Path(a.out))
+    print(pts.to_string(index=False))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -23,6 +23,8 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 # Standard LIBERO evaluation step limits (the usual protocol; libero_10 is "Long").
 SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
+# robosuite's OSC_POSE controller (output_max): an action of 1 moves the end effector 5 cm / turns it 0.5 rad in one step
+OSC_POS_SCALE, OSC_ROT_SCALE = 0.05, 0.5
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,6 @@ the simulator's obs format, for tests.
 from __future__ import annotations
 
 import dataclasses
-
 import functools
 import json
 from pathlib import Path

@@ -34,7 +34,6 @@ are inside functions.
 from __future__ import annotations
 
 import dataclasses
-
 import hashlib
 import os
 import time

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .config import OSC_POS_SCALE  # m per unit action (robosuite OSC_POSE)
 from .results import SLOT_TYPES
 
 
@@ -74,7 +75,6 @@ def slot_type_mass(alpha: np.ndarray, valid: np.ndarray, target: int, reference:
 
 
 # ---- one query batch under the L_compose augmentations (App. I) ---------------------------------------
-OSC_POS_SCALE = 0.05  # robosuite OSC_POSE: an action of 1 moves the end effector 5 cm in one step (output_max)
 
 
 def probe_batch(model, batch: dict, donor: dict | None, unnormalize, seed: int) -> dict:

@@ -224,7 +224,7 @@ def plot_learning_curves(panels: dict[str, dict[str, list[tuple[float, pd.DataFr
     rows = []
     fig = _figure(figsize=(5 * len(panels), 3.6))
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
-    for ax, (xlabel, curves) in zip(axes, panels.items()):
+    for ax, (xlabel, curves) in zip(axes, panels.items(), strict=True):
         for label, points in curves.items():
             pts = sorted((float(x), rate_of(df)) for x, df in points)
             if not pts or any(r.n == 0 for _, r in pts):

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .metrics import OSC_POS_SCALE
+from .config import OSC_POS_SCALE
 from .paper import markdown_table, paper_table
 
 # the names marked F401 are not used here; they stay importable from here, as before the split

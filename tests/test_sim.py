@@ -214,7 +214,7 @@ def test_mesh_grid_changes_the_render_only():
     before, after = runs[4.0][0]
     assert before > 100_000 and after < before / 2
     np.testing.assert_array_equal(runs[0.0][1], runs[4.0][1])  # the physics did not see the grid
-    for (rgb0, seg0), (rgb4, seg4) in zip(runs[0.0][2], runs[4.0][2]):
+    for (rgb0, seg0), (rgb4, seg4) in zip(runs[0.0][2], runs[4.0][2], strict=True):
         d = np.abs(rgb0.astype(int) - rgb4.astype(int))
         assert 0 < d.mean() < 3.0  # the image moved, a little (mean under 3 of 255 levels)
         assert (seg0 == seg4).mean() > 0.99

@@ -24,11 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import SUITE_MAX_STEPS, Config
+from ..config import OSC_POS_SCALE, OSC_ROT_SCALE, SUITE_MAX_STEPS, Config
 from .settle import EXPERT_SETTLE_STEPS
 
-POS_SCALE = 0.05  # m per unit action (robosuite OSC_POSE output_max)
-ROT_SCALE = 0.5  # rad per unit action
+POS_SCALE, ROT_SCALE = OSC_POS_SCALE, OSC_ROT_SCALE  # m, rad per unit action (config: robosuite OSC_POSE)
 OPEN, CLOSE = -1.0, 1.0
 MAX_OPENING = 0.075  # widest object extent the Panda hand can close across (m)
 
@@ -235,15 +234,17 @@ class ScriptedExpert:
         v = d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]
         return float(np.arctan2(v[1], v[0]))
 
+    def _robot_root(self) -> int:
+        """Body id of the robot's root (its base)."""
+        return int(self.env.sim.model._model.body(self.env.raw.robots[0].robot_model.root_body).id)
+
     def _toward_base(self) -> np.ndarray:
         """Unit xy vector from the grip site towards the robot's base."""
-        m = self.env.sim.model._model
-        v = self.env.sim.data.xpos[m.body(self.env.raw.robots[0].robot_model.root_body).id][:2] - self.ee()[:2]
+        v = self.env.sim.data.xpos[self._robot_root()][:2] - self.ee()[:2]
         return v / max(np.linalg.norm(v), 1e-9)
 
     def robot_bodies(self) -> set[int]:
-        m = self.env.sim.model._model
-        return set(body_subtree(m, m.body(self.env.raw.robots[0].robot_model.root_body).id))
+        return set(body_subtree(self.env.sim.model._model, self._robot_root()))
 
     def hand_points_local(self) -> np.ndarray:
         """(P, 3) points filling the open hand's collision geoms, in the grip-site frame

@@ -39,7 +39,6 @@ import csv
 import dataclasses
 import json
 import math
-import os
 import random
 import shutil
 import sys
@@ -54,6 +53,20 @@ import torch.nn as nn
 
 from . import checkpoint as ckpt
 from .config import Config, get_config, variant
+from .distributed import (  # noqa: F401  (Dist, setup_distributed: re-exported, they lived here)
+    Dist,
+    allreduce_mean,
+    barrier,
+    full_state,
+    full_tensor,
+    gather_objects,
+    load_optim_state,
+    optim_state,
+    setup_distributed,
+    teardown,
+    unwrap,
+    wrap,
+)
 from .paths import checkpoints_dir
 
 # Which submodules of OAWAM each stage trains (LoRA adapters are added in stage II).
@@ -99,10 +112,6 @@ def ema_decay_at(step: int, decay: float) -> float:
 # ---------------------------------------------------------------------------------------------------
 # trainable groups, LoRA, EMA
 # ---------------------------------------------------------------------------------------------------
-def _unwrap(model: nn.Module) -> nn.Module:
-    return model.module if hasattr(model, "module") and isinstance(model.module, nn.Module) else model
-
-
 def add_lora(model: nn.Module, cfg: Config) -> nn.Module:
     """Inject peft LoRA adapters (r, alpha, dropout from cfg) into the trunk's seven projections."""
     from .params import add_lora as inject
@@ -170,7 +179,7 @@ class EMA:
 
     def state_dict(self) -> dict:
         """Full tensors on CPU (under FSDP each shard is gathered: every rank must call this)."""
-        return {"decay": self.decay, "shadow": {n: _full(v).cpu() for n, v in self.shadow.items()}}
+        return {"decay": self.decay, "shadow": {n: full_tensor(v).cpu() for n, v in self.shadow.items()}}
 
     def load_state_dict(self, sd: dict) -> None:
         missing = set(self.shadow) ^ set(sd["shadow"])
@@ -183,11 +192,6 @@ class EMA:
 
                 v = distribute_tensor(v.to(sh.dtype), sh.device_mesh, sh.placements)
             sh.copy_(v)
-
-
-def _full(t: torch.Tensor) -> torch.Tensor:
-    """A DTensor (FSDP shard) -> the full tensor; plain tensors pass through."""
-    return t.full_tensor() if hasattr(t, "full_tensor") else t
 
 
 def policy_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
@@ -363,83 +367,6 @@ def read_log(path: Path | str) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------------
-# distributed
-# ---------------------------------------------------------------------------------------------------
-@dataclasses.dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
-    strategy: str = "single"  # "single", "ddp" or "fsdp"
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(cfg: Config, strategy: str | None = None) -> Dist:
-    """Read torchrun's environment; init the process group (NCCL on GPU, gloo on CPU) if world > 1."""
-    import torch.distributed as dist
-
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-    cuda = torch.cuda.is_available()
-    device = torch.device(f"cuda:{local}" if cuda else "cpu")
-    if cuda:
-        torch.cuda.set_device(device)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if cuda else "gloo")
-    if strategy is None:
-        strategy = "single" if world == 1 else ("fsdp" if cfg.name == "paper" else "ddp")
-    if strategy not in ("single", "ddp", "fsdp"):
-        raise TrainError(f"strategy must be 'single', 'ddp' or 'fsdp', got {strategy!r}")
-    return Dist(rank, world, local, device, strategy)
-
-
-def _wrap(model: nn.Module, d: Dist) -> nn.Module:
-    if d.strategy == "ddp":
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        # find_unused_parameters: a stage's groups may hold parameters a batch does not reach
-        # (e.g. role_attn when the variant has no role loss), which plain DDP would wait for forever.
-        return DDP(model, device_ids=[d.local_rank] if d.device.type == "cuda" else None,
-                   find_unused_parameters=True)
-    if d.strategy == "fsdp":
-        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
-
-        mp = (MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
-              if d.device.type == "cuda" else MixedPrecisionPolicy())
-        layers = getattr(model.trunk, "layers", [])
-        for layer in layers:  # one FSDP unit per decoder block (the paper's 32 blocks), then the root
-            fully_shard(layer, mp_policy=mp)
-        fully_shard(model, mp_policy=mp)
-        return model
-    return model
-
-
-def _full_state(model: nn.Module, d: Dist) -> dict[str, torch.Tensor]:
-    """The full (unsharded) state dict on CPU; under FSDP gathered from all ranks."""
-    if d.strategy == "fsdp":
-        from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
-
-        return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
-    return {k: v.detach().cpu() for k, v in _unwrap(model).state_dict().items()}
-
-
-def _allreduce_mean(values: dict[str, float], d: Dist) -> dict[str, float]:
-    if d.world == 1:
-        return values
-    import torch.distributed as dist
-
-    keys = sorted(values)
-    t = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=d.device)
-    dist.all_reduce(t)
-    return {k: float(v) / d.world for k, v in zip(keys, t.tolist(), strict=True)}
-
-
-
-# ---------------------------------------------------------------------------------------------------
 # the loop
 # ---------------------------------------------------------------------------------------------------
 def default_out_dir(cfg: Config, variant_name: str) -> Path:
@@ -551,20 +478,15 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         ckpt.check_data_stats(prev_meta, stats, f"'{out_dir}' ")
         ckpt.check_shapes(state["model"], model, f"'{out_dir}' ({ckpt.STATE}) ")
         model.load_state_dict(state["model"])
-    model = _wrap(model, d)
-    named = [(n, p) for n, p in _unwrap(model).named_parameters() if p.requires_grad]
+    model = wrap(model, d)
+    named = [(n, p) for n, p in unwrap(model).named_parameters() if p.requires_grad]
     opt = make_optimizer(named, cfg)
     ema = EMA(named, cfg.ema_decay) if stage == 2 else None
     sampler = IndexSampler(len(dataset), seed=cfg.seed * 1000 + stage)
     start = 0
     log_rows: list[dict] = []
     if state is not None:
-        if d.strategy == "fsdp":
-            from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
-
-            set_optimizer_state_dict(model, opt, state["optimizer"], options=StateDictOptions(full_state_dict=True))
-        else:
-            opt.load_state_dict(state["optimizer"])
+        load_optim_state(opt, model, state["optimizer"], d)
         if ema is not None:
             ema.load_state_dict(state["ema"])
         sampler.load_state_dict(state["sampler"])
@@ -587,7 +509,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         return out_dir
     run_means: dict[str, float] = {}
     warned_nograd = False
-    groups = [g for g in STAGE_GROUPS[stage] if getattr(_unwrap(model), g, None) is not None]
+    groups = [g for g in STAGE_GROUPS[stage] if getattr(unwrap(model), g, None) is not None]
     meta_common = dict(preset=cfg.name, variant=variant_name, stage=stage, total_steps=total, data_stats=stats,
                        config=dataclasses.asdict(cfg), trainable_groups=groups + (["lora"] if lora else ["trunk"] if full_trunk else []),
                        trainable_params=sum(p.numel() for _, p in named),
@@ -609,26 +531,20 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
 
     def save(step_done: int) -> None:
         """Checkpoint after `step_done` updates: policy weights, resume state, log, meta (rank 0 writes)."""
-        live = _full_state(model, d)
+        live = full_state(model, d)
         if ema is not None:
-            with ema.swapped_in(_unwrap(model)):
-                policy = _full_state(model, d) if d.strategy == "fsdp" else policy_state_dict(_unwrap(model))
+            with ema.swapped_in(unwrap(model)):
+                policy = full_state(model, d) if d.strategy == "fsdp" else policy_state_dict(unwrap(model))
             if d.strategy == "fsdp":
                 policy = _merge_lora_keys(policy, cfg)
         else:
             policy = live
-        rngs = [_rng_state()]
-        if d.world > 1:
-            import torch.distributed as dist
-
-            gathered: list = [None] * d.world
-            dist.all_gather_object(gathered, rngs[0])
-            rngs = gathered
-        optim_state = _optim_state(opt, model, d)  # collective under FSDP: every rank calls it
+        rngs = gather_objects(_rng_state(), d)
+        optim = optim_state(opt, model, d)  # collective under FSDP: every rank calls it
         ema_state = ema.state_dict() if ema is not None else None
         if not d.main:
             return
-        train_state = {"model": live, "optimizer": optim_state, "ema": ema_state,
+        train_state = {"model": live, "optimizer": optim, "ema": ema_state,
                        "sampler": sampler.state_dict(), "rng": rngs, "step": step_done}
         seconds = seconds_before + (time.perf_counter() - t_run)
         done_steps = step_done - start
@@ -681,7 +597,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
             ema_d = ema.update(named, step) if ema is not None else None
             done = step + 1
             vals = {k: float(v.detach()) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
-            vals = _allreduce_mean(vals, d)
+            vals = allreduce_mean(vals, d)
             row = {"step": step, "lr": lr, **{f"loss_{k}" if k != "total" else "loss": v for k, v in vals.items()}}
             weights = loss_weights(cfg, step, total)
             row.update({f"w_{k}": float(v) for k, v in weights.items()})
@@ -715,24 +631,13 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         if bar is not None:
             bar.close()
         log.close()
-    if d.world > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
+    barrier(d)
     return out_dir
 
 
 def ckpt_log_rows(out_dir: Path) -> list[dict]:
     p = Path(out_dir) / ckpt.LOG
     return read_log(p) if p.is_file() else []
-
-
-def _optim_state(opt: torch.optim.Optimizer, model: nn.Module, d: Dist) -> dict:
-    if d.strategy == "fsdp":
-        from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict
-
-        return get_optimizer_state_dict(model, opt, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
-    return opt.state_dict()
 
 
 def _merge_lora_keys(sd: dict[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:
@@ -776,10 +681,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"oawam train: error: {e}", file=sys.stderr)
         return 2
     finally:
-        import torch.distributed as dist
-
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        teardown()
     return 0
 
 

@@ -8,7 +8,8 @@ A checkpoint is a folder::
                           the weights, tensor shapes
       train_state.pt      what exact resume needs: the live (un-merged) trainable state, optimizer,
                           EMA shadow, RNG and sampler states (not needed to run the policy; not shipped)
-      train_log.csv       one row per step with every named loss (written by `oawam_lite.train`)
+      train_log.csv       one row per step with every named loss (`RunLog`, written by `oawam_lite.train`;
+                          `read_log` reads it)
 
 Every file is written to a temporary name in the same folder and then renamed
 (`os.replace` is atomic on POSIX), so an existing checkpoint is never
@@ -27,6 +28,7 @@ differs from today's preset + variant it warns (`ConfigDriftWarning`).
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import hashlib
 import json
@@ -262,6 +264,76 @@ def load_train_state(path: Path | str) -> dict:
         return torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for corrupt pickles / zips
         raise CheckpointError(f"resume state '{p}' cannot be read (corrupted or truncated?): {e}") from None
+
+
+# ---------------------------------------------------------------------------------------------------
+# the run log (train_log.csv)
+# ---------------------------------------------------------------------------------------------------
+class RunLog:
+    """Every named loss per step: rows in memory, streamed as JSON lines to `train_log.csv.partial` while
+    training (for `tail -f`), written atomically to `train_log.csv` with each checkpoint."""
+
+    def __init__(self, out_dir: Path, rows: list[dict] | None = None, enabled: bool = True):
+        self.out_dir, self.rows, self.enabled = out_dir, list(rows or []), enabled
+        self._partial = out_dir / (LOG + ".partial")
+        if enabled:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            self._f = open(self._partial, "w")
+            for r in self.rows:
+                self._f.write(json.dumps(r) + "\n")
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        if self.enabled:
+            self._f.write(json.dumps(row) + "\n")
+            self._f.flush()
+
+    def columns(self) -> list[str]:
+        cols: list[str] = []
+        for r in self.rows:
+            cols.extend(k for k in r if k not in cols)
+        return cols
+
+    def write(self) -> Path:
+        cols = self.columns()
+
+        def w(tmp: Path) -> None:
+            with open(tmp, "w", newline="") as f:
+                wr = csv.DictWriter(f, fieldnames=cols, restval="")
+                wr.writeheader()
+                wr.writerows(self.rows)
+
+        return atomic_write(self.out_dir / LOG, w)
+
+    def close(self) -> None:
+        if self.enabled and not self._f.closed:
+            self._f.close()
+            self._partial.unlink(missing_ok=True)
+
+
+def read_log(path: Path | str) -> list[dict]:
+    """Rows of a train_log.csv (numbers parsed), for plots and for resuming."""
+    p = Path(path)
+    p = p / LOG if p.is_dir() else p
+    with open(p, newline="") as f:
+        rows = list(csv.DictReader(f))
+
+    def num(v: str):
+        if v == "":
+            return None
+        try:
+            f = float(v)
+        except ValueError:
+            return v
+        return int(f) if f.is_integer() and "." not in v and "e" not in v.lower() else f
+
+    return [{k: num(v) for k, v in r.items()} for r in rows]
+
+
+def ckpt_log_rows(out_dir: Path) -> list[dict]:
+    """The rows of the checkpoint folder's train_log.csv, or [] if it has none."""
+    p = Path(out_dir) / LOG
+    return read_log(p) if p.is_file() else []
 
 
 def stats_close(a: Any, b: Any, atol: float = 1e-6, path: str = "") -> str | None:

@@ -35,9 +35,7 @@ bf16 compute on GPU; only rank 0 writes files, with a full (gathered) state dict
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
-import json
 import math
 import random
 import shutil
@@ -52,6 +50,7 @@ import torch
 import torch.nn as nn
 
 from . import checkpoint as ckpt
+from .checkpoint import RunLog, ckpt_log_rows, read_log  # noqa: F401  (re-exported: the run log lived here)
 from .config import Config, get_config, variant
 from .distributed import (  # noqa: F401  (Dist, setup_distributed: re-exported, they lived here)
     Dist,
@@ -303,70 +302,6 @@ def _set_rng_state(s: dict) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------
-# logging
-# ---------------------------------------------------------------------------------------------------
-class RunLog:
-    """Every named loss per step: rows in memory, streamed as JSON lines to `train_log.csv.partial` while
-    training (for `tail -f`), written atomically to `train_log.csv` with each checkpoint."""
-
-    def __init__(self, out_dir: Path, rows: list[dict] | None = None, enabled: bool = True):
-        self.out_dir, self.rows, self.enabled = out_dir, list(rows or []), enabled
-        self._partial = out_dir / (ckpt.LOG + ".partial")
-        if enabled:
-            out_dir.mkdir(parents=True, exist_ok=True)
-            self._f = open(self._partial, "w")
-            for r in self.rows:
-                self._f.write(json.dumps(r) + "\n")
-
-    def add(self, row: dict) -> None:
-        self.rows.append(row)
-        if self.enabled:
-            self._f.write(json.dumps(row) + "\n")
-            self._f.flush()
-
-    def columns(self) -> list[str]:
-        cols: list[str] = []
-        for r in self.rows:
-            cols.extend(k for k in r if k not in cols)
-        return cols
-
-    def write(self) -> Path:
-        cols = self.columns()
-
-        def w(tmp: Path) -> None:
-            with open(tmp, "w", newline="") as f:
-                wr = csv.DictWriter(f, fieldnames=cols, restval="")
-                wr.writeheader()
-                wr.writerows(self.rows)
-
-        return ckpt.atomic_write(self.out_dir / ckpt.LOG, w)
-
-    def close(self) -> None:
-        if self.enabled and not self._f.closed:
-            self._f.close()
-            self._partial.unlink(missing_ok=True)
-
-
-def read_log(path: Path | str) -> list[dict]:
-    """Rows of a train_log.csv (numbers parsed), for plots and for resuming."""
-    p = Path(path)
-    p = p / ckpt.LOG if p.is_dir() else p
-    with open(p, newline="") as f:
-        rows = list(csv.DictReader(f))
-
-    def num(v: str):
-        if v == "":
-            return None
-        try:
-            f = float(v)
-        except ValueError:
-            return v
-        return int(f) if f.is_integer() and "." not in v and "e" not in v.lower() else f
-
-    return [{k: num(v) for k, v in r.items()} for r in rows]
-
-
-# ---------------------------------------------------------------------------------------------------
 # the loop
 # ---------------------------------------------------------------------------------------------------
 def default_out_dir(cfg: Config, variant_name: str) -> Path:
@@ -463,7 +398,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                f"the checkpoint holds the starting (--init) weights unchanged")
         warnings.warn(msg, stacklevel=2)
         if d.main:
-            RunLog(out_dir, [], enabled=False).write()
+            ckpt.RunLog(out_dir, [], enabled=False).write()
             ckpt.save(out_dir, policy_state_dict(model), dict(
                 preset=cfg.name, variant=variant_name, stage=stage, step=total, total_steps=total, complete=True,
                 skipped=msg, data_stats=stats, config=dataclasses.asdict(cfg), trainable_params=0,
@@ -493,12 +428,12 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         start = int(state["step"])
         rng = state["rng"][d.rank] if d.rank < len(state["rng"]) else state["rng"][0]
         _set_rng_state(rng)
-        log_rows = [r for r in ckpt_log_rows(out_dir) if int(r["step"]) < start]
+        log_rows = [r for r in ckpt.ckpt_log_rows(out_dir) if int(r["step"]) < start]
     else:
         torch.manual_seed(cfg.seed + stage + 7919 * d.rank)  # per-rank noise (flow tau, augmentations)
         np.random.seed((cfg.seed + stage + 7919 * d.rank) % 2**32)
         random.seed(cfg.seed + stage + 7919 * d.rank)
-    log = RunLog(out_dir, log_rows, enabled=d.main)
+    log = ckpt.RunLog(out_dir, log_rows, enabled=d.main)
 
     n_tokens = None
     t_run = time.perf_counter()
@@ -633,11 +568,6 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         log.close()
     barrier(d)
     return out_dir
-
-
-def ckpt_log_rows(out_dir: Path) -> list[dict]:
-    p = Path(out_dir) / ckpt.LOG
-    return read_log(p) if p.is_file() else []
 
 
 def _merge_lora_keys(sd: dict[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:

@@ -193,22 +193,29 @@ class EMA:
             sh.copy_(v)
 
 
-def policy_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
+@torch.no_grad()
+def policy_state_dict(model: nn.Module, state: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """The model's weights with LoRA merged in: W + scaling * B @ A under the plain OAWAM key names.
 
-    Computed without touching the live weights (peft's merge/unmerge would round them), so exact
-    resume is unaffected.
+    The one LoRA merge of the kit. `state`: a full state dict of `model` to merge (under FSDP the gathered
+    one, `distributed.full_state`); default a copy of `model.state_dict()`. Each peft `LoraLayer` of `model`
+    names its adapter (the active one) and its scaling, so no adapter name is assumed here; a model without
+    LoRA passes through unchanged. Computed without touching the live weights (peft's merge/unmerge would
+    round them), so exact resume is unaffected.
     """
     from peft.tuners.lora import LoraLayer
 
-    sd = {k: v.detach().clone() for k, v in model.state_dict().items() if "lora_" not in k}
+    if state is None:
+        state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    sd = {k: v for k, v in state.items() if "lora_" not in k}
     for name, mod in model.named_modules():
         if isinstance(mod, LoraLayer):
-            with torch.no_grad():
-                delta = mod.get_delta_weight(mod.active_adapters[0])
-            w = f"{name}.base_layer.weight"
-            base = sd.pop(w)
-            sd[f"{name}.weight"] = base + delta.to(base.dtype)
+            adapter = mod.active_adapters[0]
+            a = state[f"{name}.lora_A.{adapter}.weight"].float()
+            b = state[f"{name}.lora_B.{adapter}.weight"].float()
+            delta = (b @ a).T if getattr(mod, "fan_in_fan_out", False) else b @ a
+            base = sd.pop(f"{name}.base_layer.weight")
+            sd[f"{name}.weight"] = base + (delta * mod.scaling[adapter]).to(base.dtype)
             if f"{name}.base_layer.bias" in sd:
                 sd[f"{name}.bias"] = sd.pop(f"{name}.base_layer.bias")
     return sd
@@ -467,18 +474,18 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     def save(step_done: int) -> None:
         """Checkpoint after `step_done` updates: policy weights, resume state, log, meta (rank 0 writes)."""
         live = full_state(model, d)
-        if ema is not None:
+        policy = live
+        if ema is not None:  # Stage II: the policy is the EMA weights with LoRA merged in
             with ema.swapped_in(unwrap(model)):
+                # under FSDP the gathered state (only rank 0 gets it; merged there, below)
                 policy = full_state(model, d) if d.strategy == "fsdp" else policy_state_dict(unwrap(model))
-            if d.strategy == "fsdp":
-                policy = _merge_lora_keys(policy, cfg)
-        else:
-            policy = live
         rngs = gather_objects(_rng_state(), d)
         optim = optim_state(opt, model, d)  # collective under FSDP: every rank calls it
         ema_state = ema.state_dict() if ema is not None else None
         if not d.main:
             return
+        if ema is not None and d.strategy == "fsdp":
+            policy = policy_state_dict(unwrap(model), policy)
         train_state = {"model": live, "optimizer": optim, "ema": ema_state,
                        "sampler": sampler.state_dict(), "rng": rngs, "step": step_done}
         seconds = seconds_before + (time.perf_counter() - t_run)
@@ -568,21 +575,6 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         log.close()
     barrier(d)
     return out_dir
-
-
-def _merge_lora_keys(sd: dict[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:
-    """policy_state_dict for an already gathered state dict (FSDP path): fold lora_B @ lora_A in."""
-    scale = cfg.lora_alpha / cfg.lora_r
-    out = {k: v for k, v in sd.items() if "lora_" not in k and ".base_layer." not in k}
-    for k, v in sd.items():
-        if k.endswith(".base_layer.weight"):
-            name = k[: -len(".base_layer.weight")]
-            a = sd[f"{name}.lora_A.default.weight"].float()
-            b = sd[f"{name}.lora_B.default.weight"].float()
-            out[f"{name}.weight"] = (v.float() + scale * (b @ a)).to(v.dtype)
-        elif k.endswith(".base_layer.bias"):
-            out[k.replace(".base_layer.bias", ".bias")] = v
-    return out
 
 
 # ---------------------------------------------------------------------------------------------------

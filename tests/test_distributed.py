@@ -1,5 +1,6 @@
 """The training loop under torchrun: 2 CPU processes (gloo) for a few `debug` steps, with DDP and with
-the FSDP2 path the `paper` preset uses; both ranks must end with identical weights.
+the FSDP2 path the `paper` preset uses (Stage 0, and Stage II with its LoRA merge of the gathered state);
+both ranks must end with identical weights.
 
 This file is also the worker that torchrun launches (`python -m torch.distributed.run ... this_file`).
 """
@@ -67,7 +68,7 @@ def _launch(cache, out, strategy, stage):
     return [torch.load(out / f"rank{i}.pt") for i in range(2)]
 
 
-@pytest.mark.parametrize("strategy,stage", [("ddp", 2), ("fsdp", 0)])
+@pytest.mark.parametrize("strategy,stage", [("ddp", 2), ("fsdp", 0), ("fsdp", 2)])
 def test_two_cpu_ranks_end_with_identical_weights(cache, tmp_path, strategy, stage):
     from oawam_lite import checkpoint as ckpt
 
@@ -79,6 +80,9 @@ def test_two_cpu_ranks_end_with_identical_weights(cache, tmp_path, strategy, sta
     assert meta["world_size"] == 2 and meta["strategy"] == strategy and meta["step"] == STEPS
     live = ckpt.load_train_state(tmp_path / "ckpt")["model"]  # what rank 0 saved is what both ranks hold
     assert all(torch.equal(live[k], r0[k]) for k in r0)
+    if stage == 2:  # the policy: the EMA with LoRA merged in (under FSDP from the gathered state), plain keys
+        policy, _ = ckpt.load_weights(tmp_path / "ckpt")
+        assert not any("lora_" in k or "base_layer" in k for k in policy)
     torch.manual_seed(0 + stage)  # and the weights did train (the loop's initial-weight seed)
     from oawam_lite.config import get_config
     from oawam_lite.model import OAWAM

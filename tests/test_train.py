@@ -87,6 +87,29 @@ def test_resume_is_bitwise_exact(ds, chain, tmp_path, stage):
         assert isinstance(model, OAWAM) and meta["stage"] == 2
 
 
+def test_the_one_lora_merge_reads_the_adapter_from_peft_and_takes_a_gathered_state():
+    """policy_state_dict folds W + scaling * B @ A in from the model or from a gathered state dict (the FSDP
+    path) alike, under plain OAWAM keys, whatever name the peft adapter has; the live weights stay as they are."""
+    from oawam_lite.params import add_lora
+    from oawam_lite.train import policy_state_dict
+
+    cfg = get_config("debug", stage=2)
+    torch.manual_seed(0)
+    m = add_lora(OAWAM(cfg), cfg, adapter_name="policy")
+    with torch.no_grad():
+        for n, p in m.named_parameters():
+            if "lora_B" in n:
+                p.normal_(0, 0.05)  # peft starts B at 0: make the merge do something
+    live = {k: v.detach().clone() for k, v in m.state_dict().items()}
+    merged, gathered = policy_state_dict(m), policy_state_dict(m, live)
+    assert list(merged) == list(gathered) and set(merged) == set(OAWAM(cfg).state_dict())
+    assert all(torch.equal(merged[k], gathered[k]) for k in merged)
+    q = "trunk.layers.0.self_attn.q_proj"
+    want = live[f"{q}.base_layer.weight"] + m.get_submodule(q).get_delta_weight("policy")
+    assert torch.equal(merged[f"{q}.weight"], want) and not torch.equal(want, live[f"{q}.base_layer.weight"])
+    assert all(torch.equal(v, live[k]) for k, v in m.state_dict().items())
+
+
 class _Interrupting:
     """The dataset, raising KeyboardInterrupt (a user's Ctrl-C) at its `at`-th item."""
 

@@ -30,6 +30,16 @@ Distributed: the same function under `torchrun --nproc_per_node N -m oawam_lite.
 `cfg.batch_size * world_size` samples. For the `paper` preset (or `strategy="fsdp"`) the trunk's
 decoder layers and the model are sharded with FSDP2 (`torch.distributed.fsdp.fully_shard`) and
 bf16 compute on GPU; only rank 0 writes files, with a full (gathered) state dict.
+
+What lives here: the loop `train` (its phases are the private helpers below it, in the order it runs
+them) and its parts: the schedules (`lr_at`, `ema_decay_at`), the stage's trainable groups
+(`STAGE_GROUPS`, `set_trainable`), LoRA (`add_lora`; `policy_state_dict`, the one LoRA merge), the
+optimizer (`make_optimizer`), `EMA`, the seeded `IndexSampler`, the RNG state, and the torchrun entry
+point `main`. Elsewhere: the distributed helpers (torchrun environment, process group, DDP / FSDP2
+wrapping, full state dicts, all-reduce of logged values) in `oawam_lite.distributed`; the run log
+(`RunLog`, `read_log`: train_log.csv) beside the checkpoint code in `oawam_lite.checkpoint`; the stage
+chain 0 -> I -> II of every shipped variant in `oawam_lite.plan`. `Dist`, `setup_distributed`, `RunLog`,
+`read_log` and `ckpt_log_rows` still import from here.
 """
 
 from __future__ import annotations
@@ -52,7 +62,7 @@ import torch.nn as nn
 from . import checkpoint as ckpt
 from .checkpoint import RunLog, ckpt_log_rows, read_log  # noqa: F401  (re-exported: the run log lived here)
 from .config import Config, get_config, variant
-from .distributed import (  # noqa: F401  (Dist, setup_distributed: re-exported, they lived here)
+from .distributed import (  # Dist, setup_distributed: also imported from here (they lived here)
     Dist,
     allreduce_mean,
     barrier,
@@ -308,6 +318,14 @@ def _set_rng_state(s: dict) -> None:
         torch.cuda.set_rng_state_all(s["cuda"])
 
 
+def _seed_rank(cfg: Config, rank: int) -> None:
+    """Seed torch / numpy / python for a fresh run, differently on each rank."""
+    seed = cfg.seed + cfg.stage + 7919 * rank
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
 # ---------------------------------------------------------------------------------------------------
 # the loop
 # ---------------------------------------------------------------------------------------------------
@@ -339,29 +357,9 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
     out_dir = Path(out_dir) if out_dir is not None else default_out_dir(cfg, variant_name)
     prev_meta = None
     if resume:
-        if not (out_dir / ckpt.META).is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint to resume in '{out_dir}' (missing {ckpt.META})")
-        prev_meta = ckpt.read_meta(out_dir)
-        for key, want in (("preset", cfg.name), ("variant", variant_name), ("stage", stage)):
-            if prev_meta[key] != want:
-                raise ckpt.CheckpointError(f"--resume: checkpoint '{out_dir}' has {key}={prev_meta[key]!r} "
-                                           f"but this run has {key}={want!r}")
-        if steps is None:
-            total = int(prev_meta["total_steps"])
-        elif steps != prev_meta["total_steps"]:
-            raise TrainError(f"--resume: checkpoint '{out_dir}' was a {prev_meta['total_steps']}-step run; "
-                             f"--steps {steps} would change its schedule")
-        from .plan import recipe_drift  # plan imports train lazily; here the other way round
-
-        drift = recipe_drift(prev_meta, cfg)
-        if drift:  # resuming would finish one schedule with another recipe's settings (e.g. a forgotten --set)
-            raise TrainError(f"--resume: checkpoint '{out_dir}' was trained with another recipe than this run: "
-                             f"{'; '.join(drift[:4])}; resume with the same settings or train into a new folder")
-    if not isinstance(total, int) or isinstance(total, bool) or total <= 0:
-        raise TrainError(f"step count must be a positive int, got {total!r} "
-                         f"({'--steps' if steps is not None else f'cfg.steps[{stage}]'})")
-    if stop_after is not None and not 0 < stop_after <= total:
-        raise TrainError(f"stop_after must be in 1..{total}, got {stop_after}")
+        prev_meta = _resume_meta(cfg, variant_name, out_dir, steps)
+        total = int(prev_meta["total_steps"]) if steps is None else total
+    _check_steps(total, steps, stage, stop_after)
 
     # ---- data ---------------------------------------------------------------------------------
     if dataset is None:
@@ -372,202 +370,78 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
                          f"write demos and build the cache first (oawam demos / oawam cache)")
     stats = dataset_stats(dataset)
 
-    # ---- model --------------------------------------------------------------------------------
+    # ---- model, optimizer, EMA, sampler (from the resume state when resuming) -------------------
     d = setup_distributed(cfg, strategy)
-    torch.manual_seed(cfg.seed + stage)  # same initial weights on every rank
-    if model_fn is None:
-        from .model import OAWAM as model_fn  # noqa: N813
-    model = model_fn(cfg)
-    init_meta = None
-    if init is not None and not resume:
-        init_meta = ckpt.read_meta(init)
-        ckpt.check_data_stats(init_meta, stats, f"'{ckpt.resolve(init)}' ")
-        ckpt.load_into(model, init, cfg)
-        if stage > 0 and init_meta["stage"] not in (stage - 1, stage):  # same stage: a warm restart (plan.py)
-            warnings.warn(f"--init checkpoint is stage {init_meta['stage']}, not the previous stage {stage - 1}",
-                          stacklevel=2)
-        if init_meta["variant"] != variant_name:
-            warnings.warn(f"--init checkpoint is variant {init_meta['variant']!r}, this run {variant_name!r}",
-                          stacklevel=2)
     full_trunk = stage == 2 and cfg.stage2_trunk == "full"
     lora = stage == 2 and not full_trunk
-    if lora:
-        add_lora(model, cfg)
-    set_trainable(model, stage, full_trunk)
-    model.to(d.device)
-
-    from .losses import loss_weights, mask_width
-
-    active = any(v > 0 for s in sorted({0, total // 2, total - 1}) for v in loss_weights(cfg, s, total).values())
-    if not resume and (not active or not any(p.requires_grad for p in model.parameters())):
+    model, init_meta = _build_model(cfg, variant_name, model_fn, None if resume else init, stats, d.device,
+                                    lora=lora, full_trunk=full_trunk)
+    if not resume and not _has_work(cfg, total, model):
         # e.g. no-world or holistic in Stage I, whose only loss (L_world) is off / who have no slot path
         msg = (f"variant {variant_name} has no loss term weighted in (or nothing to train) for stage {stage}: "
                f"the checkpoint holds the starting (--init) weights unchanged")
         warnings.warn(msg, stacklevel=2)
         if d.main:
-            ckpt.RunLog(out_dir, [], enabled=False).write()
-            ckpt.save(out_dir, policy_state_dict(model), dict(
-                preset=cfg.name, variant=variant_name, stage=stage, step=total, total_steps=total, complete=True,
-                skipped=msg, data_stats=stats, config=dataclasses.asdict(cfg), trainable_params=0,
-                init=None if init_meta is None else dict(path=str(init), variant=init_meta["variant"],
-                                                         stage=init_meta["stage"], step=init_meta["step"]),
-                git=ckpt.git_commit()), half=half)
+            _save_unchanged(out_dir, model, cfg, variant_name, total, msg, stats, init, init_meta, half)
         return out_dir
-
-    state = None
-    if resume:
-        state = ckpt.load_train_state(out_dir)
-        ckpt.check_data_stats(prev_meta, stats, f"'{out_dir}' ")
-        ckpt.check_shapes(state["model"], model, f"'{out_dir}' ({ckpt.STATE}) ")
-        model.load_state_dict(state["model"])
-    model = wrap(model, d)
-    named = [(n, p) for n, p in unwrap(model).named_parameters() if p.requires_grad]
-    opt = make_optimizer(named, cfg)
-    ema = EMA(named, cfg.ema_decay) if stage == 2 else None
-    sampler = IndexSampler(len(dataset), seed=cfg.seed * 1000 + stage)
-    start = 0
-    log_rows: list[dict] = []
+    state = _load_resume_state(out_dir, model, prev_meta, stats) if resume else None
+    run = _start_run(model, cfg, d, len(dataset))
     if state is not None:
-        load_optim_state(opt, model, state["optimizer"], d)
-        if ema is not None:
-            ema.load_state_dict(state["ema"])
-        sampler.load_state_dict(state["sampler"])
-        start = int(state["step"])
-        rng = state["rng"][d.rank] if d.rank < len(state["rng"]) else state["rng"][0]
-        _set_rng_state(rng)
-        log_rows = [r for r in ckpt.ckpt_log_rows(out_dir) if int(r["step"]) < start]
+        start, log_rows = _restore(run, state, out_dir)
     else:
-        torch.manual_seed(cfg.seed + stage + 7919 * d.rank)  # per-rank noise (flow tau, augmentations)
-        np.random.seed((cfg.seed + stage + 7919 * d.rank) % 2**32)
-        random.seed(cfg.seed + stage + 7919 * d.rank)
+        start, log_rows = 0, []
+        _seed_rank(cfg, d.rank)  # per-rank noise (flow tau, augmentations)
     log = ckpt.RunLog(out_dir, log_rows, enabled=d.main)
+
+    # ---- the updates, saving as they go -------------------------------------------------------
+    from .losses import loss_weights
 
     n_tokens = None
     t_run = time.perf_counter()
-    seconds_before = float(prev_meta.get("train_seconds", 0.0)) if prev_meta and state is not None else 0.0
+    seconds_before = float(prev_meta.get("train_seconds", 0.0)) if prev_meta else 0.0  # resumed: time so far
     end = stop_after if stop_after is not None else total
     if start >= end:
         log.close()
         return out_dir
+    meta_common = _meta_common(cfg, variant_name, total, stats, run, dataset, lora=lora, full_trunk=full_trunk,
+                               init=init, init_meta=init_meta, resumed_meta=prev_meta)
+    save = _saver(run, log, out_dir, meta_common, start=start, t_run=t_run, seconds_before=seconds_before, half=half)
+    bar = _progress_bar(cfg, variant_name, start, end, full_trunk) if progress and d.main else None
     run_means: dict[str, float] = {}
     warned_nograd = False
-    groups = [g for g in STAGE_GROUPS[stage] if getattr(unwrap(model), g, None) is not None]
-    meta_common = dict(preset=cfg.name, variant=variant_name, stage=stage, total_steps=total, data_stats=stats,
-                       config=dataclasses.asdict(cfg), trainable_groups=groups + (["lora"] if lora else ["trunk"] if full_trunk else []),
-                       trainable_params=sum(p.numel() for _, p in named),
-                       lora=dict(r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
-                                 targets=list(LORA_TARGETS), merged_into_weights=True) if lora else None,
-                       ema=dict(decay=cfg.ema_decay, warmup="min(decay, (1+step)/(10+step))",
-                                weights_are_ema=True) if stage == 2 else None,
-                       init=None if init_meta is None else dict(path=str(init), preset=init_meta["preset"],
-                                                                variant=init_meta["variant"],
-                                                                stage=init_meta["stage"], step=init_meta["step"]),
-                       data=dict(n_samples=len(dataset), n_episodes=len(getattr(dataset, "episodes", [])) or None,
-                                 backend=ckpt.jsonable(getattr(dataset, "backend", None)),
-                                 cache=ckpt.jsonable(getattr(dataset, "root", None))),
-                       vq_path=ckpt.jsonable(getattr(dataset, "vq_path", None)),
-                       world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_size,
-                       git=ckpt.git_commit())
-    if prev_meta and state is not None:
-        meta_common["init"] = prev_meta.get("init")
-
-    def save(step_done: int) -> None:
-        """Checkpoint after `step_done` updates: policy weights, resume state, log, meta (rank 0 writes)."""
-        live = full_state(model, d)
-        policy = live
-        if ema is not None:  # Stage II: the policy is the EMA weights with LoRA merged in
-            with ema.swapped_in(unwrap(model)):
-                # under FSDP the gathered state (only rank 0 gets it; merged there, below)
-                policy = full_state(model, d) if d.strategy == "fsdp" else policy_state_dict(unwrap(model))
-        rngs = gather_objects(_rng_state(), d)
-        optim = optim_state(opt, model, d)  # collective under FSDP: every rank calls it
-        ema_state = ema.state_dict() if ema is not None else None
-        if not d.main:
-            return
-        if ema is not None and d.strategy == "fsdp":
-            policy = policy_state_dict(unwrap(model), policy)
-        train_state = {"model": live, "optimizer": optim, "ema": ema_state,
-                       "sampler": sampler.state_dict(), "rng": rngs, "step": step_done}
-        seconds = seconds_before + (time.perf_counter() - t_run)
-        done_steps = step_done - start
-        meta = dict(meta_common, step=step_done, complete=step_done >= total, train_seconds=round(seconds, 3),
-                    s_per_step=round((time.perf_counter() - t_run) / max(1, done_steps), 4),
-                    tokens_per_step=n_tokens)
-        log.write()
-        ckpt.save(out_dir, policy, meta, train_state=train_state, half=half)
-
-    bar = None
-    if progress and d.main:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=end, initial=start, desc=f"{cfg.name} {variant_name} {STAGE_NAMES[stage]}"
-                   + (f" [trunk: {'full' if full_trunk else 'LoRA'}]" if stage == 2 else ""),
-                   dynamic_ncols=True, file=sys.stderr)
     done, snap = start, None
     try:
-        model.train()
+        run.model.train()
         for step in range(start, end):
             t0, c0 = time.perf_counter(), time.process_time()
-            snap = (sampler.state_dict(), _rng_state())  # what an interrupted update must give back
-            idx = sampler.next(cfg.batch_size * d.world)[d.rank::d.world]
+            snap = (run.sampler.state_dict(), _rng_state())  # what an interrupted update must give back
+            idx = run.sampler.next(cfg.batch_size * d.world)[d.rank::d.world]
             batch = _to_device(collate([dataset[i] for i in idx]), d.device)
             if "input_ids" in batch:
                 n_tokens = int(batch["input_ids"].numel()) * d.world
-            lr = lr_at(step, total, cfg.lr[stage], cfg.warmup_frac, cfg.min_lr_frac)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            mw = mask_width(cfg, step, total) if stage == 0 else None
-            autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if d.device.type == "cuda"
-                        else contextlib.nullcontext())
-            with autocast:
-                _, losses = model(batch, step=step, total_steps=total, mask_width=mw)
-            loss = losses["total"]
-            opt.zero_grad(set_to_none=True)
-            if loss.requires_grad:
-                loss.backward()
-                grads = [p for _, p in named if p.grad is not None]
-                # max_norm=inf when clipping is off: the norm is still logged and the grads scale by 1.0
-                gn = (torch.nn.utils.clip_grad_norm_(grads, cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
-                      if grads else torch.zeros(()))
-                opt.step()
-            else:  # e.g. the no-world variant in Stage I, whose only loss is switched off
-                gn = torch.zeros(())
-                if not warned_nograd:
-                    warnings.warn(f"{variant_name} stage {stage}: the total loss has no gradient (every term is "
-                                  f"switched off for this variant); steps only log", stacklevel=2)
-                    warned_nograd = True
-            ema_d = ema.update(named, step) if ema is not None else None
+            losses, lr, mw, gn, ema_d = _update(run, cfg, batch, step, total)
+            if not losses["total"].requires_grad and not warned_nograd:  # nothing was stepped
+                warnings.warn(f"{variant_name} stage {stage}: the total loss has no gradient (every term is "
+                              f"switched off for this variant); steps only log", stacklevel=2)
+                warned_nograd = True
             done = step + 1
             vals = {k: float(v.detach()) for k, v in losses.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
             vals = allreduce_mean(vals, d)
-            row = {"step": step, "lr": lr, **{f"loss_{k}" if k != "total" else "loss": v for k, v in vals.items()}}
             weights = loss_weights(cfg, step, total)
-            row.update({f"w_{k}": float(v) for k, v in weights.items()})
-            row.update(grad_norm=float(gn), mask_width=mw if mw is not None else "",
-                       ema_decay=ema_d if ema_d is not None else "", sec=round(time.perf_counter() - t0, 4),
-                       cpu_sec=round(time.process_time() - c0, 4))
-            log.add(row)
-            for k, v in vals.items():
-                run_means[k] = v if k not in run_means else 0.9 * run_means[k] + 0.1 * v
-            if bar is not None:
-                bar.update(1)
-                # running means of the total and of every term that is weighted in at this step
-                bar.set_postfix({k: f"{v:.3g}" for k, v in sorted(run_means.items(), key=lambda kv: kv[0] != "total")
-                                 if k == "total" or weights.get(k, 0.0) > 0}, refresh=False)
+            log.add(_log_row(step, vals, weights, lr=lr, grad_norm=gn, mask_width=mw, ema_decay=ema_d, t0=t0, c0=c0))
+            _show_progress(bar, run_means, vals, weights)
             if save_every and (step + 1) % save_every == 0 and step + 1 < end:
-                save(step + 1)
+                save(step + 1, n_tokens)
                 if d.main and (step + 1) in snapshots:  # a learning-curve point: the policy at this update
-                    snap_dir = out_dir.parent / f"{out_dir.name}_step{step + 1}"
-                    shutil.rmtree(snap_dir, ignore_errors=True)
-                    shutil.copytree(out_dir, snap_dir, ignore=shutil.ignore_patterns(ckpt.STATE, "*.partial"))
-        save(end)
+                    _snapshot(out_dir, step + 1)
+        save(end, n_tokens)
     except KeyboardInterrupt:  # keep what was done: a resumable checkpoint at the last finished update
         if done > start:
             if snap is not None and done == step:  # interrupted mid-update: undo its draw from sampler and RNGs
-                sampler.load_state_dict(snap[0])
+                run.sampler.load_state_dict(snap[0])
                 _set_rng_state(snap[1])
             log.rows = [r for r in log.rows if r["step"] < done]
-            save(done)
+            save(done, n_tokens)
         raise
     finally:
         if bar is not None:
@@ -575,6 +449,268 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         log.close()
     barrier(d)
     return out_dir
+
+
+# ---------------------------------------------------------------------------------------------------
+# the phases of train(), in the order it runs them
+# ---------------------------------------------------------------------------------------------------
+def _resume_meta(cfg: Config, variant_name: str, out_dir: Path, steps: int | None) -> dict:
+    """meta.json of the run to resume in `out_dir`, refused if it is another preset, variant or stage, another
+    step count than `steps` (when given) or another recipe than `cfg`."""
+    if not (out_dir / ckpt.META).is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint to resume in '{out_dir}' (missing {ckpt.META})")
+    prev_meta = ckpt.read_meta(out_dir)
+    for key, want in (("preset", cfg.name), ("variant", variant_name), ("stage", cfg.stage)):
+        if prev_meta[key] != want:
+            raise ckpt.CheckpointError(f"--resume: checkpoint '{out_dir}' has {key}={prev_meta[key]!r} "
+                                       f"but this run has {key}={want!r}")
+    if steps is not None and steps != prev_meta["total_steps"]:
+        raise TrainError(f"--resume: checkpoint '{out_dir}' was a {prev_meta['total_steps']}-step run; "
+                         f"--steps {steps} would change its schedule")
+    from .plan import recipe_drift  # plan imports train lazily; here the other way round
+
+    drift = recipe_drift(prev_meta, cfg)
+    if drift:  # resuming would finish one schedule with another recipe's settings (e.g. a forgotten --set)
+        raise TrainError(f"--resume: checkpoint '{out_dir}' was trained with another recipe than this run: "
+                         f"{'; '.join(drift[:4])}; resume with the same settings or train into a new folder")
+    return prev_meta
+
+
+def _check_steps(total: Any, steps: int | None, stage: int, stop_after: int | None) -> None:
+    """Refuse a step count that is not a positive int, and a stop_after outside 1..total."""
+    if not isinstance(total, int) or isinstance(total, bool) or total <= 0:
+        raise TrainError(f"step count must be a positive int, got {total!r} "
+                         f"({'--steps' if steps is not None else f'cfg.steps[{stage}]'})")
+    if stop_after is not None and not 0 < stop_after <= total:
+        raise TrainError(f"stop_after must be in 1..{total}, got {stop_after}")
+
+
+def _build_model(cfg: Config, variant_name: str, model_fn: Callable[[Config], nn.Module] | None,
+                 init: Path | None, stats: dict | None, device: torch.device, *, lora: bool,
+                 full_trunk: bool) -> tuple[nn.Module, dict | None]:
+    """This stage's model on `device`, built with the loop's seed (the same initial weights on every rank),
+    started from the `init` checkpoint if given (refused if its data statistics differ from `stats`; warns
+    if it is not the previous stage or is another variant), with LoRA for Stage II's LoRA route and the
+    stage's groups trainable. Returns (model, the init checkpoint's meta or None)."""
+    stage = cfg.stage
+    torch.manual_seed(cfg.seed + stage)  # same initial weights on every rank
+    if model_fn is None:
+        from .model import OAWAM as model_fn  # noqa: N813
+    model = model_fn(cfg)
+    init_meta = None
+    if init is not None:  # the warnings' stacklevel=3 names train()'s caller
+        init_meta = ckpt.read_meta(init)
+        ckpt.check_data_stats(init_meta, stats, f"'{ckpt.resolve(init)}' ")
+        ckpt.load_into(model, init, cfg)
+        if stage > 0 and init_meta["stage"] not in (stage - 1, stage):  # same stage: a warm restart (plan.py)
+            warnings.warn(f"--init checkpoint is stage {init_meta['stage']}, not the previous stage {stage - 1}",
+                          stacklevel=3)
+        if init_meta["variant"] != variant_name:
+            warnings.warn(f"--init checkpoint is variant {init_meta['variant']!r}, this run {variant_name!r}",
+                          stacklevel=3)
+    if lora:
+        add_lora(model, cfg)
+    set_trainable(model, stage, full_trunk)
+    model.to(device)
+    return model, init_meta
+
+
+def _has_work(cfg: Config, total: int, model: nn.Module) -> bool:
+    """Whether the stage weights in a loss term (at its first, middle or last update) and has anything to train."""
+    from .losses import loss_weights
+
+    active = any(v > 0 for s in sorted({0, total // 2, total - 1}) for v in loss_weights(cfg, s, total).values())
+    return active and any(p.requires_grad for p in model.parameters())
+
+
+def _save_unchanged(out_dir: Path, model: nn.Module, cfg: Config, variant_name: str, total: int, msg: str,
+                    stats: dict | None, init: Path | None, init_meta: dict | None, half: bool) -> None:
+    """The checkpoint of a stage with nothing to train: the starting weights, complete, `skipped` in its meta."""
+    ckpt.RunLog(out_dir, [], enabled=False).write()
+    ckpt.save(out_dir, policy_state_dict(model), dict(
+        preset=cfg.name, variant=variant_name, stage=cfg.stage, step=total, total_steps=total, complete=True,
+        skipped=msg, data_stats=stats, config=dataclasses.asdict(cfg), trainable_params=0,
+        init=None if init_meta is None else dict(path=str(init), variant=init_meta["variant"],
+                                                 stage=init_meta["stage"], step=init_meta["step"]),
+        git=ckpt.git_commit()), half=half)
+
+
+def _load_resume_state(out_dir: Path, model: nn.Module, prev_meta: dict, stats: dict | None) -> dict:
+    """The resume state saved in `out_dir`, its live weights loaded into `model` (refused if the dataset's
+    statistics or the tensor shapes differ from the checkpoint's)."""
+    state = ckpt.load_train_state(out_dir)
+    ckpt.check_data_stats(prev_meta, stats, f"'{out_dir}' ")
+    ckpt.check_shapes(state["model"], model, f"'{out_dir}' ({ckpt.STATE}) ")
+    model.load_state_dict(state["model"])
+    return state
+
+
+@dataclasses.dataclass
+class _Run:
+    """What the updates and the saves of one run share."""
+
+    model: nn.Module  # wrapped for the strategy (DDP / FSDP2); `unwrap(model)` is the plain model
+    d: Dist
+    named: list[tuple[str, nn.Parameter]]  # the trainable parameters
+    opt: torch.optim.AdamW
+    ema: EMA | None  # Stage II only
+    sampler: IndexSampler
+
+
+def _start_run(model: nn.Module, cfg: Config, d: Dist, n_samples: int) -> _Run:
+    """Wrap `model` for the strategy, then AdamW over its trainable parameters, the EMA (Stage II) and the
+    seeded sampler of the `n_samples` dataset indices."""
+    model = wrap(model, d)
+    named = [(n, p) for n, p in unwrap(model).named_parameters() if p.requires_grad]
+    opt = make_optimizer(named, cfg)
+    ema = EMA(named, cfg.ema_decay) if cfg.stage == 2 else None
+    sampler = IndexSampler(n_samples, seed=cfg.seed * 1000 + cfg.stage)
+    return _Run(model, d, named, opt, ema, sampler)
+
+
+def _restore(run: _Run, state: dict, out_dir: Path) -> tuple[int, list[dict]]:
+    """Put a resume state into the optimizer, EMA, sampler and this rank's RNGs; returns (the update to go on
+    from, the log rows before it)."""
+    d = run.d
+    load_optim_state(run.opt, run.model, state["optimizer"], d)
+    if run.ema is not None:
+        run.ema.load_state_dict(state["ema"])
+    run.sampler.load_state_dict(state["sampler"])
+    start = int(state["step"])
+    rng = state["rng"][d.rank] if d.rank < len(state["rng"]) else state["rng"][0]
+    _set_rng_state(rng)
+    return start, [r for r in ckpt.ckpt_log_rows(out_dir) if int(r["step"]) < start]
+
+
+def _meta_common(cfg: Config, variant_name: str, total: int, stats: dict | None, run: _Run, dataset: Any, *,
+                 lora: bool, full_trunk: bool, init: Path | None, init_meta: dict | None,
+                 resumed_meta: dict | None) -> dict:
+    """The meta.json fields every checkpoint of this run shares (each save adds step, timing, completeness)."""
+    d, stage, named = run.d, cfg.stage, run.named
+    groups = [g for g in STAGE_GROUPS[stage] if getattr(unwrap(run.model), g, None) is not None]
+    meta = dict(preset=cfg.name, variant=variant_name, stage=stage, total_steps=total, data_stats=stats,
+                config=dataclasses.asdict(cfg),
+                trainable_groups=groups + (["lora"] if lora else ["trunk"] if full_trunk else []),
+                trainable_params=sum(p.numel() for _, p in named),
+                lora=dict(r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
+                          targets=list(LORA_TARGETS), merged_into_weights=True) if lora else None,
+                ema=dict(decay=cfg.ema_decay, warmup="min(decay, (1+step)/(10+step))",
+                         weights_are_ema=True) if stage == 2 else None,
+                init=None if init_meta is None else dict(path=str(init), preset=init_meta["preset"],
+                                                         variant=init_meta["variant"],
+                                                         stage=init_meta["stage"], step=init_meta["step"]),
+                data=dict(n_samples=len(dataset), n_episodes=len(getattr(dataset, "episodes", [])) or None,
+                          backend=ckpt.jsonable(getattr(dataset, "backend", None)),
+                          cache=ckpt.jsonable(getattr(dataset, "root", None))),
+                vq_path=ckpt.jsonable(getattr(dataset, "vq_path", None)),
+                world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_size,
+                git=ckpt.git_commit())
+    if resumed_meta:  # a resumed run keeps the init its first part recorded
+        meta["init"] = resumed_meta.get("init")
+    return meta
+
+
+def _saver(run: _Run, log: ckpt.RunLog, out_dir: Path, meta_common: dict, *, start: int, t_run: float,
+           seconds_before: float, half: bool) -> Callable[[int, int | None], None]:
+    """`save(step_done, tokens_per_step)`: the run's checkpoint after `step_done` updates (policy weights,
+    resume state, log, meta). Every rank calls it (the gathers are collective); rank 0 writes."""
+    model, d, ema, total = run.model, run.d, run.ema, meta_common["total_steps"]
+
+    def save(step_done: int, tokens_per_step: int | None) -> None:
+        live = full_state(model, d)
+        policy = live
+        if ema is not None:  # Stage II: the policy is the EMA weights with LoRA merged in
+            with ema.swapped_in(unwrap(model)):
+                # under FSDP the gathered state (only rank 0 gets it; merged there, below)
+                policy = full_state(model, d) if d.strategy == "fsdp" else policy_state_dict(unwrap(model))
+        rngs = gather_objects(_rng_state(), d)
+        optim = optim_state(run.opt, model, d)  # collective under FSDP: every rank calls it
+        ema_state = ema.state_dict() if ema is not None else None
+        if not d.main:
+            return
+        if ema is not None and d.strategy == "fsdp":
+            policy = policy_state_dict(unwrap(model), policy)
+        train_state = {"model": live, "optimizer": optim, "ema": ema_state,
+                       "sampler": run.sampler.state_dict(), "rng": rngs, "step": step_done}
+        seconds = seconds_before + (time.perf_counter() - t_run)
+        done_steps = step_done - start
+        meta = dict(meta_common, step=step_done, complete=step_done >= total, train_seconds=round(seconds, 3),
+                    s_per_step=round((time.perf_counter() - t_run) / max(1, done_steps), 4),
+                    tokens_per_step=tokens_per_step)
+        log.write()
+        ckpt.save(out_dir, policy, meta, train_state=train_state, half=half)
+
+    return save
+
+
+def _progress_bar(cfg: Config, variant_name: str, start: int, end: int, full_trunk: bool):
+    """A tqdm bar (on stderr) over the updates start..end, named after the run."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=end, initial=start, desc=f"{cfg.name} {variant_name} {STAGE_NAMES[cfg.stage]}"
+                + (f" [trunk: {'full' if full_trunk else 'LoRA'}]" if cfg.stage == 2 else ""),
+                dynamic_ncols=True, file=sys.stderr)
+
+
+def _update(run: _Run, cfg: Config, batch: dict, step: int,
+            total: int) -> tuple[dict, float, float | None, torch.Tensor, float | None]:
+    """Update `step` of `total` on `batch`: the scheduled learning rate, the forward (Stage 0: at the scheduled
+    OA mask width; bf16 autocast on GPU), backward, gradient clipping, the AdamW step (none when the loss has
+    no gradient) and the EMA. Returns (losses, lr, mask width or None, grad norm, EMA decay or None)."""
+    from .losses import mask_width
+
+    lr = lr_at(step, total, cfg.lr[cfg.stage], cfg.warmup_frac, cfg.min_lr_frac)
+    for g in run.opt.param_groups:
+        g["lr"] = lr
+    mw = mask_width(cfg, step, total) if cfg.stage == 0 else None
+    autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if run.d.device.type == "cuda"
+                else contextlib.nullcontext())
+    with autocast:
+        _, losses = run.model(batch, step=step, total_steps=total, mask_width=mw)
+    loss = losses["total"]
+    run.opt.zero_grad(set_to_none=True)
+    if loss.requires_grad:
+        loss.backward()
+        grads = [p for _, p in run.named if p.grad is not None]
+        # max_norm=inf when clipping is off: the norm is still logged and the grads scale by 1.0
+        gn = (torch.nn.utils.clip_grad_norm_(grads, cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
+              if grads else torch.zeros(()))
+        run.opt.step()
+    else:  # e.g. the no-world variant in Stage I, whose only loss is switched off
+        gn = torch.zeros(())
+    ema_d = run.ema.update(run.named, step) if run.ema is not None else None
+    return losses, lr, mw, gn, ema_d
+
+
+def _log_row(step: int, vals: dict[str, float], weights: dict, *, lr: float, grad_norm: torch.Tensor,
+             mask_width: float | None, ema_decay: float | None, t0: float, c0: float) -> dict:
+    """One train_log.csv row: the update's losses (mean over ranks), their weights, lr, grad norm, mask width,
+    EMA decay, and wall / CPU seconds since `t0` / `c0`."""
+    row = {"step": step, "lr": lr, **{f"loss_{k}" if k != "total" else "loss": v for k, v in vals.items()}}
+    row.update({f"w_{k}": float(v) for k, v in weights.items()})
+    row.update(grad_norm=float(grad_norm), mask_width=mask_width if mask_width is not None else "",
+               ema_decay=ema_decay if ema_decay is not None else "", sec=round(time.perf_counter() - t0, 4),
+               cpu_sec=round(time.process_time() - c0, 4))
+    return row
+
+
+def _show_progress(bar, run_means: dict[str, float], vals: dict[str, float], weights: dict) -> None:
+    """Fold `vals` into the running means; on the bar (if any), one more update and the running total and
+    every term weighted in at this step."""
+    for k, v in vals.items():
+        run_means[k] = v if k not in run_means else 0.9 * run_means[k] + 0.1 * v
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix({k: f"{v:.3g}" for k, v in sorted(run_means.items(), key=lambda kv: kv[0] != "total")
+                         if k == "total" or weights.get(k, 0.0) > 0}, refresh=False)
+
+
+def _snapshot(out_dir: Path, step: int) -> Path:
+    """A copy of the checkpoint in `out_dir` without its resume state, `<out_dir>_step<step>`."""
+    snap_dir = out_dir.parent / f"{out_dir.name}_step{step}"
+    shutil.rmtree(snap_dir, ignore_errors=True)
+    shutil.copytree(out_dir, snap_dir, ignore=shutil.ignore_patterns(ckpt.STATE, "*.partial"))
+    return snap_dir
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,6 +1,6 @@
 """The learning curves of docs/training.md from the saved rollout rows: closed-loop success of the lite V0 against
-Stage-II updates (the preset's chain, 20 demos per task) and against the demos per task (two Stage-II cycles,
-4000 updates). Every point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read
+Stage-II updates (the preset's chain, 20 demos per task) and against the demos per task (10, 20, 50; after one
+and after two Stage-II cycles, 2000 and 4000 updates). Every point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read
 from the row file named below and checked against the checkpoint's weights sha256; a point whose file is not
 there yet is left out and said so.
 
@@ -24,7 +24,7 @@ from oawam_lite.plots import plot_learning_curves  # noqa: E402
 R = REPO / "data" / "results"
 C = REPO / "data" / "checkpoints"
 UPDATES = "Stage-II updates (20 demos per task)"
-DEMOS = "demos per task (4000 Stage-II updates)"
+DEMOS = "demos per task"
 # (panel, curve, x, row file, checkpoint folder whose weights the rows must carry)
 POINTS = [
     (UPDATES, "V0", 2000, R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv", C / "lite_V0_stage2"),
@@ -32,12 +32,15 @@ POINTS = [
     (UPDATES, "V0", 6000, R / "learning_curve/eval_V0_nopast_6000upd_libero_object.csv", C / "lite_V0_stage2_x3"),
     (UPDATES, "V0", 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
     (UPDATES, "V0", 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
-    (DEMOS, "V0", 10, R / "learning_curve/eval_V0_demos10_4000upd_libero_object.csv",
-     C / "study_demos10/lite_V0_stage2_x2"),
-    (DEMOS, "V0", 20, R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv", C / "lite_V0_stage2_x2"),
-    (DEMOS, "V0", 50, R / "learning_curve/eval_V0_demos50_4000upd_libero_object.csv",
-     C / "demos50/lite_V0_stage2_x2"),
 ]
+for _upd, _cyc in ((2000, ""), (4000, "_x2")):
+    POINTS += [
+        (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",
+         C / f"study_demos10/lite_V0_stage2{_cyc}"),
+        (DEMOS, f"V0 after {_upd} updates", 20, POINTS[0 if _upd == 2000 else 1][3], C / f"lite_V0_stage2{_cyc}"),
+        (DEMOS, f"V0 after {_upd} updates", 50, R / f"learning_curve/eval_V0_demos50_{_upd}upd_libero_object.csv",
+         C / f"demos50/lite_V0_stage2{_cyc}"),
+    ]
 
 
 def _rows(path: Path, checkpoint: Path) -> pd.DataFrame | None:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -181,11 +182,15 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
         when = f"; time left at the s/update measured so far: {est / 60:.0f} min" if est else ""
         print(f"[train-all] {i + 1}/{len(runs)} {r.name} from {r.init or 'scratch'}{when}", flush=True)
         resume = m is not None and (out / "train_state.pt").is_file()
-        train(cfg, r.variant, out_dir=out, init=None if resume or r.init is None else folder(base, r.init, root),
-              resume=resume, save_every=max(1, base.steps[r.stage] // 20),
-              dataset=dataset_fn(cfg) if dataset_fn else None,
-              snapshots=tuple(k * base.steps[2] // 4 for k in (1, 2, 3))
-              if r.stage == 2 and r.variant == "V0" and r.cycle == 1 else ())
+        with warnings.catch_warnings():
+            # the plan starts V1-V3 from V0's Stage 0 and no-world / no-compose / mean-pool from V0's Stage I on
+            # purpose (`chain`): train()'s warning about an --init of another variant is for hand-made chains
+            warnings.filterwarnings("ignore", message="--init checkpoint is variant", category=UserWarning)
+            train(cfg, r.variant, out_dir=out, init=None if resume or r.init is None else folder(base, r.init, root),
+                  resume=resume, save_every=max(1, base.steps[r.stage] // 20),
+                  dataset=dataset_fn(cfg) if dataset_fn else None,
+                  snapshots=tuple(k * base.steps[2] // 4 for k in (1, 2, 3))
+                  if r.stage == 2 and r.variant == "V0" and r.cycle == 1 else ())
         m = _meta(out) or {}
         sec_per_step[r.stage] = float(m.get("s_per_step") or 0.0)
     print(f"[train-all] done in {(time.time() - t0) / 60:.1f} min")

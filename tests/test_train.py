@@ -338,6 +338,15 @@ def test_train_all_runs_stage2_cycles_as_warm_restarts_and_skips_finished_runs(d
     train_all("debug", variants=("V0",), **kw)  # rerun: every run is done, nothing retrained
     assert _files(out) == before
     assert "V0_stage2_x2 (done)" in capsys.readouterr().out
+    # V1 starts from V0's Stage 0 on purpose (the shared trunk of the A1 variants): no warning about it
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train_all("debug", variants=("V1",), **kw)
+    assert ckpt.read_meta(tmp_path / "debug_V1_stage1")["init"]["path"].endswith("debug_V0_stage0")
+    assert ckpt.read_meta(tmp_path / "debug_V1_stage2_x2")["complete"]
+    assert not [w for w in caught if "--init checkpoint is variant" in str(w.message)]
     # a finished cycle 1 of another recipe (here: fewer updates recorded) is stale: refused, nothing written
     import json
 

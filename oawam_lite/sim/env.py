@@ -142,8 +142,8 @@ def simplify_visual_meshes(env, grid_mm: float) -> tuple[int, int]:
     """Snap the vertices of every visual-only mesh (no geom using it collides) to a grid of `grid_mm` mm, in
     place, and drop the triangles that collapse; returns (triangles before, after) over those meshes.
 
-    Each mesh keeps its own vertices: a cell's vertices all become its first one, so no vertex is moved off
-    the surface by more than the cell's diagonal, and every kept corner keeps its normal and texture
+    Each mesh keeps its own vertices: a cell's vertices all become its first one, so no corner moves by more
+    than the cell's diagonal (~7 mm on a 4 mm grid), and every kept corner keeps its normal and texture
     coordinate. Only the rendering changes (the meshes are uploaded again to the offscreen context); the
     collision geoms, and so the physics and the success check, are untouched. At 64 px a pixel spans ~1.5 cm
     of the table, so a 4 mm grid moves the image little (docs/evaluation.md has the measured cost and

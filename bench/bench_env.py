@@ -26,8 +26,7 @@ from oawam_lite.sim.env import LiberoEnv
 
 def ms_per_step(fast: bool, steps: int, size: int, suite: str, task: int, mesh_grid_mm: float = 0.0) -> float:
     """ms per env step (physics + 3 renders) for one render setting."""
-    env = LiberoEnv(suite, task, get_config("lite", mesh_grid_mm=float(mesh_grid_mm)), fast_render=fast,
-                    camera_size=size)
+    env = LiberoEnv(suite, task, get_config("lite"), fast_render=fast, camera_size=size, mesh_grid_mm=mesh_grid_mm)
     try:
         env.reset(seed=0)
         rng = np.random.default_rng(0)

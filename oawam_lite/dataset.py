@@ -19,7 +19,6 @@ the simulator's obs format, for tests.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 from pathlib import Path
@@ -299,8 +298,8 @@ def build_cache(cfg: Config, out: Path | None = None, vq=None, labels=None, max_
 
                     if depth_env is not None:
                         depth_env.close()
-                    depth_env = LiberoEnv(suite, task_id, dataclasses.replace(cfg, mesh_grid_mm=0.0), wrist=False,
-                                          depth=True)  # the demos' own meshes
+                    depth_env = LiberoEnv(suite, task_id, cfg, wrist=False, depth=True,
+                                          mesh_grid_mm=0.0)  # the demos' own meshes
                 demo["agentview_depth"], demo["agentview_intrinsics"] = render_depths(
                     depth_env, demo["states"], demo["agentview_seg"])
             ep = perceive_episode(perception, demo_observations(demo)[lead:], suite, task_id,

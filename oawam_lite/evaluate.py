@@ -33,7 +33,6 @@ are inside functions.
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import os
 import time
@@ -217,9 +216,8 @@ def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | N
 def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int, mesh_grid_mm: int | None = None):
     from .sim.env import LiberoEnv
 
-    if mesh_grid_mm is not None:  # a render-cost study: the visual meshes on a grid (sim.env.simplify_visual_meshes)
-        cfg = dataclasses.replace(cfg, mesh_grid_mm=float(mesh_grid_mm))
-    env = LiberoEnv(suite, task, cfg, wrist=False)  # the policy reads agentview RGB + masks, not the wrist view
+    # the policy reads agentview RGB + masks, not the wrist view; mesh_grid_mm: a render-cost study (None: the cfg's)
+    env = LiberoEnv(suite, task, cfg, wrist=False, mesh_grid_mm=mesh_grid_mm)
     if axis != "none":
         from .sim import perturb
 

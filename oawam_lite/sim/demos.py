@@ -16,7 +16,6 @@ whole.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import time
@@ -163,7 +162,7 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
     failures = kept_failures + sum(int(a.get("failures_before", 0)) for _, a in done[len(kept):])
     own_env = env is None
     # demonstrations are the data: always LIBERO's meshes (mesh_grid_mm is a cost setting of closed-loop rollouts)
-    env = env or LiberoEnv(suite, tid, dataclasses.replace(cfg, mesh_grid_mm=0.0), cameras=True)
+    env = env or LiberoEnv(suite, tid, cfg, cameras=True, mesh_grid_mm=0.0)
     try:
         attrs = file_attributes(env, cfg)
         fails_here = 0

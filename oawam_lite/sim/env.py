@@ -193,6 +193,7 @@ class LiberoEnv:
             `cfg.mesh_grid_mm` the visual meshes' grid (`simplify_visual_meshes`; 0 = LIBERO's meshes).
         cameras: render agentview + wrist (+ agentview segmentation); False = state only (fast).
         fast_render: override `cfg.fast_render`.
+        mesh_grid_mm: override `cfg.mesh_grid_mm` (0 = LIBERO's meshes: the demonstrations and the cache).
         camera_size: override `cfg.camera_size`.
         wrist: also render the wrist camera (demonstrations keep it: LIBERO's hdf5 layout has it).
         bddl_file: build from this BDDL file instead of the task's (the layout perturbation uses it).
@@ -205,7 +206,7 @@ class LiberoEnv:
     """
 
     def __init__(self, suite: str, task: int | str, cfg: Config, cameras: bool = True,
-                 fast_render: bool | None = None, camera_size: int | None = None,
+                 fast_render: bool | None = None, camera_size: int | None = None, mesh_grid_mm: float | None = None,
                  bddl_file: str | Path | None = None, build_seed: int | None = None, wrist: bool = True,
                  depth: bool | None = None) -> None:
         self.suite = suite
@@ -217,6 +218,7 @@ class LiberoEnv:
         self.cfg = cfg
         self.cameras = cameras
         self.fast_render = cfg.fast_render if fast_render is None else bool(fast_render)
+        self.mesh_grid_mm = float(cfg.mesh_grid_mm if mesh_grid_mm is None else mesh_grid_mm)
         self.camera_size = int(camera_size or cfg.camera_size)
         self.bddl_file = Path(bddl_file) if bddl_file else bddl_path(suite, self.task_id)
         # Hooks run after every reset (robot-init and layout perturbations register here).
@@ -262,7 +264,7 @@ class LiberoEnv:
         self.mesh_triangles = (0, 0)  # visual-mesh triangles (before, after) the grid; (0, 0) = LIBERO's meshes
         if self.cameras:
             set_fast_render(self.raw, self.fast_render)
-            self.mesh_triangles = simplify_visual_meshes(self.raw, self.cfg.mesh_grid_mm)
+            self.mesh_triangles = simplify_visual_meshes(self.raw, self.mesh_grid_mm)
         self._refresh_names()
 
     def _refresh_names(self) -> None:

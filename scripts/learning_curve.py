@@ -25,10 +25,13 @@ R = REPO / "data" / "results"
 C = REPO / "data" / "checkpoints"
 UPDATES = "Stage-II updates (20 demos per task)"
 DEMOS = "demos per task"
+# the preset's chain (20 demos per task) after one and two cycles: a point of both panels
+PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
+               4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
 # (panel, curve, x, row file, checkpoint folder whose weights the rows must carry)
 POINTS = [
-    (UPDATES, "V0", 2000, R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv", C / "lite_V0_stage2"),
-    (UPDATES, "V0", 4000, R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv", C / "lite_V0_stage2_x2"),
+    (UPDATES, "V0", 2000, PRESET_ROWS[2000], C / "lite_V0_stage2"),
+    (UPDATES, "V0", 4000, PRESET_ROWS[4000], C / "lite_V0_stage2_x2"),
     (UPDATES, "V0", 6000, R / "learning_curve/eval_V0_nopast_6000upd_libero_object.csv", C / "lite_V0_stage2_x3"),
     (UPDATES, "V0", 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
     (UPDATES, "V0", 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
@@ -37,7 +40,7 @@ for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",
          C / f"study_demos10/lite_V0_stage2{_cyc}"),
-        (DEMOS, f"V0 after {_upd} updates", 20, POINTS[0 if _upd == 2000 else 1][3], C / f"lite_V0_stage2{_cyc}"),
+        (DEMOS, f"V0 after {_upd} updates", 20, PRESET_ROWS[_upd], C / f"lite_V0_stage2{_cyc}"),
         (DEMOS, f"V0 after {_upd} updates", 50, R / f"learning_curve/eval_V0_demos50_{_upd}upd_libero_object.csv",
          C / f"demos50/lite_V0_stage2{_cyc}"),
     ]

@@ -243,7 +243,7 @@ def plot_learning_curves(panels: dict[str, dict[str, list[tuple[float, pd.DataFr
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle("Learning curves of the lite V0 (95% Wilson intervals)", fontsize=10)
+    fig.suptitle("Closed-loop learning curves of the lite policies (95% Wilson intervals)", fontsize=10)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -1,5 +1,5 @@
 """The learning curves of docs/training.md from the saved rollout rows: closed-loop success of the lite V0 against
-Stage-II updates (the preset's chain, 20 demos per task) and against the demos per task (10, 20, 50; after one
+Stage-II updates (the preset's chain, 20 demos per task; V0 and every other variant whose rows exist) and against the demos per task (10, 20, 50; after one
 and after two Stage-II cycles, 2000 and 4000 updates). Every point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read
 from the row file named below and checked against the checkpoint's weights sha256; a point whose file is not
 there yet is left out and said so.
@@ -36,6 +36,12 @@ POINTS = [
     (UPDATES, "V0", 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
     (UPDATES, "V0", 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
 ]
+# the other variants' chains (same recipe and data): cycle k's rows in learning_curve/, the fifth cycle's (the
+# shipped checkpoint's) in the variant's evaluation file; points whose rows are not there yet are left out
+for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
+    for _k in range(1, 6):
+        _file = R / (f"eval_{_v}_libero_object.csv" if _k == 5 else f"learning_curve/eval_{_v}_{2000 * _k}upd_libero_object.csv")
+        POINTS.append((UPDATES, _v, 2000 * _k, _file, C / (f"lite_{_v}_stage2" + (f"_x{_k}" if _k > 1 else ""))))
 for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",
@@ -54,6 +60,8 @@ def _rows(path: Path, checkpoint: Path) -> pd.DataFrame | None:
     meta = checkpoint / "meta.json"
     if meta.is_file():  # rows of other weights (a file holding several runs) are not this point's
         df = df[df["weights_sha256"] == json.loads(meta.read_text())["weights_sha256"]]
+        if df.empty:  # e.g. an earlier recipe's rows of the same name: not this checkpoint's point
+            return None
     if len(df) != 100 or df.duplicated(["task", "init_state"]).any():
         raise ValueError(f"{path}: expected the 100 episodes of init states 0-9 x 10 tasks, found {len(df)}")
     return df
@@ -67,7 +75,7 @@ def main() -> None:
     for panel, curve, x, path, ck in POINTS:
         df = _rows(path, ck)
         if df is None:
-            print(f"left out: {panel}, x = {x} (no rows at {path.relative_to(REPO)} yet)")
+            print(f"left out: {panel}, {curve} at x = {x} (no rows of {ck.name}'s weights in {path.relative_to(REPO)} yet)")
             continue
         panels.setdefault(panel, {}).setdefault(curve, []).append((x, df))
     pts = plot_learning_curves(panels, Path(a.out))

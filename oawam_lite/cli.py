@@ -108,7 +108,8 @@ def _cmd_eval_plan(a: argparse.Namespace) -> None:
     from .evalplan import print_table, run_plan
 
     rows = run_plan(a.plan, results=a.results, checkpoints=a.checkpoints, workers=a.workers, dry_run=a.dry_run,
-                    only=tuple(a.variants.split(",")) if a.variants else None)
+                    only=tuple(a.variants.split(",")) if a.variants else None,
+                    axes=tuple(a.axes.split(",")) if a.axes else None)
     if a.dry_run:
         print_table(rows)
 
@@ -218,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--results", default=None, help="result folder (default data/results)")
     s.add_argument("--checkpoints", default=None, help="checkpoint folder (default data/checkpoints)")
     s.add_argument("--variants", default=None, help="comma-separated: only these variants' cells")
+    s.add_argument("--axes", default=None, help="comma-separated: only the rollout cells of these axes ('none' = in "
+                   "distribution) and the 'swap' / 'diag' cells named")
     s.add_argument("--dry-run", action="store_true", help="print the cells, episodes to run and time, run nothing")
     s.set_defaults(fn=_cmd_eval_plan)
 

@@ -129,8 +129,18 @@ def _s_per_episode(cell: Cell, results: Path) -> float:
 
 
 def run_plan(name: str = "full", results: Path | str | None = None, checkpoints: Path | str | None = None,
-             workers: int = 2, preset: str = "lite", dry_run: bool = False, only: tuple[str, ...] | None = None) -> list[dict]:
-    """Run (or with dry_run, size) plan `name`; returns one dict per cell (variant, kind, axis, n, todo, est_min)."""
+             workers: int = 2, preset: str = "lite", dry_run: bool = False, only: tuple[str, ...] | None = None,
+             axes: tuple[str, ...] | None = None) -> list[dict]:
+    """Run (or with dry_run, size) plan `name`; returns one dict per cell (variant, kind, axis, n, todo, est_min).
+
+    `only` keeps the cells of these variants; `axes` keeps the rollout cells of these axes ("none" = in
+    distribution) and the swap / diagnostics cells where it names "swap" / "diag", so that a plan can be run
+    in the order its results are wanted (a rerun of the whole plan then skips what is done)."""
+    if axes is not None:
+        valid = set(c.axis for c in cells(name)) | {"swap", "diag"}
+        bad = sorted(set(axes) - valid)
+        if bad:
+            raise ValueError(f"eval-plan: unknown axes {bad}; valid: {sorted(valid)}")
     from .evaluate import diagnostics, evaluate, swap_binding
     from .paths import results_dir, shipped_checkpoints_dir
     from .plan import final
@@ -140,6 +150,8 @@ def run_plan(name: str = "full", results: Path | str | None = None, checkpoints:
     rows = []
     for c in cells(name):
         if only and c.variant not in only:
+            continue
+        if axes is not None and (c.axis if c.kind == "rollout" else c.kind) not in axes:
             continue
         ck = final(preset, c.variant, root)
         row = dict(kind=c.kind, variant=c.variant, axis=c.axis, levels=",".join(map(str, c.levels)), n=c.n)

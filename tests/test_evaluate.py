@@ -245,3 +245,9 @@ def test_eval_plan_counts_what_is_left_and_skips_missing_checkpoints(debug_check
     assert "V1: no shipped checkpoint" in capsys.readouterr().out
     with pytest.raises(ValueError, match="unknown evaluation plan"):
         cells("fulll")
+    # a subset of the plan's cells, in the order its results are wanted
+    some = run_plan("full", results=res, checkpoints=debug_checkpoint.parent, preset="debug", dry_run=True,
+                    only=("V0",), axes=("robot", "swap"))
+    assert sorted((r["kind"], r["axis"]) for r in some) == [("rollout", "robot"), ("swap", "none")]
+    with pytest.raises(ValueError, match="unknown axes \\['cam'\\]"):
+        run_plan("full", results=res, checkpoints=debug_checkpoint.parent, preset="debug", dry_run=True, axes=("cam",))

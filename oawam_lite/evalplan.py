@@ -136,8 +136,9 @@ def run_plan(name: str = "full", results: Path | str | None = None, checkpoints:
     `only` keeps the cells of these variants; `axes` keeps the rollout cells of these axes ("none" = in
     distribution) and the swap / diagnostics cells where it names "swap" / "diag", so that a plan can be run
     in the order its results are wanted (a rerun of the whole plan then skips what is done)."""
+    plan_cells = cells(name)
     if axes is not None:
-        valid = set(c.axis for c in cells(name)) | {"swap", "diag"}
+        valid = {c.axis for c in plan_cells} | {"swap", "diag"}
         bad = sorted(set(axes) - valid)
         if bad:
             raise ValueError(f"eval-plan: unknown axes {bad}; valid: {sorted(valid)}")
@@ -148,7 +149,7 @@ def run_plan(name: str = "full", results: Path | str | None = None, checkpoints:
     results = Path(results) if results else results_dir()
     root = Path(checkpoints) if checkpoints else shipped_checkpoints_dir()
     rows = []
-    for c in cells(name):
+    for c in plan_cells:
         if only and c.variant not in only:
             continue
         if axes is not None and (c.axis if c.kind == "rollout" else c.kind) not in axes:

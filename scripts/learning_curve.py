@@ -1,7 +1,7 @@
 """The learning curves of docs/training.md from the saved rollout rows: closed-loop success of the lite V0 against
-Stage-II updates (the preset's chain, 20 demos per task; V0 and every other variant whose rows exist) and against the demos per task (10, 20, 50; after one
-and after two Stage-II cycles, 2000 and 4000 updates). Every point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read
-from the row file named below and checked against the checkpoint's weights sha256; a point whose file is not
+Stage-II updates (the preset's chain, 20 demos per task; V0 and every other variant whose rows exist) and
+against the demos per task (10, 20, 50; after one and after two Stage-II cycles, 2000 and 4000 updates). Every
+point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read from the row file named below and checked against the checkpoint's weights sha256; a point whose file is not
 there yet is left out and said so.
 
 Run: `.venv/bin/python scripts/learning_curve.py [--out docs/plots/learning_curve.png]`.
@@ -19,6 +19,8 @@ import pandas as pd
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from oawam_lite.config import get_config  # noqa: E402
+from oawam_lite.plan import run_name  # noqa: E402
 from oawam_lite.plots import plot_learning_curves  # noqa: E402
 
 R = REPO / "data" / "results"
@@ -38,10 +40,13 @@ POINTS = [
 ]
 # the other variants' chains (same recipe and data): cycle k's rows in learning_curve/, the fifth cycle's (the
 # shipped checkpoint's) in the variant's evaluation file; points whose rows are not there yet are left out
+_LITE = get_config("lite")
 for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
-    for _k in range(1, 6):
-        _file = R / (f"eval_{_v}_libero_object.csv" if _k == 5 else f"learning_curve/eval_{_v}_{2000 * _k}upd_libero_object.csv")
-        POINTS.append((UPDATES, _v, 2000 * _k, _file, C / (f"lite_{_v}_stage2" + (f"_x{_k}" if _k > 1 else ""))))
+    for _k in range(1, _LITE.stage2_cycles + 1):
+        _upd = _LITE.steps[2] * _k
+        _file = R / (f"eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
+                     else f"learning_curve/eval_{_v}_{_upd}upd_libero_object.csv")
+        POINTS.append((UPDATES, _v, _upd, _file, C / f"lite_{run_name(_v, 2, _k)}"))
 for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",

@@ -11,4 +11,9 @@ for suite in $(.venv/bin/python -c "from oawam_lite.config import get_config; pr
 done
 [[ -f $DATA/checkpoints/vq_$P.safetensors ]] || $OAWAM vq --preset "$P"
 [[ -f $DATA/cache/$P/index.json ]] || $OAWAM cache --preset "$P"
-$OAWAM train-all --preset "$P" ${VARIANTS:+--variants "$VARIANTS"}
+# lite: the family retrained on the demonstrations today's expert makes lives in checkpoints/regen/ (the chains at
+# the top of checkpoints/ were trained on an earlier expert's demos, which today's code cannot remake; see
+# docs/training.md, "Rebuilding the shipped lite checkpoints"); TRAIN_ROOT overrides it
+ROOT=${TRAIN_ROOT:-}
+[[ -z $ROOT && $P == lite ]] && ROOT=$DATA/checkpoints/regen
+$OAWAM train-all --preset "$P" ${VARIANTS:+--variants "$VARIANTS"} ${ROOT:+--root "$ROOT"}

@@ -1,5 +1,6 @@
 """The learning curves of docs/training.md from the saved rollout rows: closed-loop success of the lite V0 against
-Stage-II updates (the preset's chain, 20 demos per task; V0 and every other variant whose rows exist) and
+Stage-II updates (the preset's chain, 20 demos per task; V0 and every other variant whose rows exist), the same
+for the family retrained on today's demos (`data/checkpoints/regen/`, a third panel once it has rows), and
 against the demos per task (10, 20, 50; after one and after two Stage-II cycles, 2000 and 4000 updates). Every
 point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read from the row file named below and checked against the checkpoint's weights sha256; a point whose file is not
 there yet is left out and said so.
@@ -27,6 +28,7 @@ R = REPO / "data" / "results"
 C = REPO / "data" / "checkpoints"
 UPDATES = "Stage-II updates (20 demos per task)"
 DEMOS = "demos per task"
+REGEN = "Stage-II updates, the family retrained on today's demos (checkpoints/regen)"
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
@@ -47,6 +49,13 @@ for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
         _file = R / (f"eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
                      else f"learning_curve/eval_{_v}_{_upd}upd_libero_object.csv")
         POINTS.append((UPDATES, _v, _upd, _file, C / f"lite_{run_name(_v, 2, _k)}"))
+# the family retrained on the demos today's code makes (docs/training.md, "The regen family"): cycle k's rows in
+# learning_curve/regen/ (left out of the tables until it becomes the shipped family)
+for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
+    for _k in range(1, _LITE.stage2_cycles + 1):
+        _upd = _LITE.steps[2] * _k
+        POINTS.append((REGEN, _v, _upd, R / f"learning_curve/regen/eval_{_v}_{_upd}upd_libero_object.csv",
+                       C / "regen" / f"lite_{run_name(_v, 2, _k)}"))
 for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",

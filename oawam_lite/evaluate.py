@@ -233,8 +233,14 @@ def _run_job(job: dict) -> list[dict]:
     torch.set_num_threads(1)
     policy = _policy_for(job["checkpoint"], job.get("replan"), job.get("euler_steps"))
     rows = []
-    env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"],
-                    job.get("mesh_grid_mm"))
+    if job.get("liberoplus"):  # one of LIBERO-plus's own task files (evaluate_liberoplus.py): its env and init state
+        from .sim import liberoplus
+
+        v = liberoplus.classify(job["liberoplus"], job["suite"], lp_id=job["episodes"][0][1])
+        env = liberoplus.make_env(v, policy.cfg, seed=job["seed"], wrist=False, mesh_grid_mm=job.get("mesh_grid_mm"))
+    else:
+        env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"],
+                        job.get("mesh_grid_mm"))
     starts = job.get("starts")  # the training demos' initial states (init_from="demos"), else None
     try:
         for i, (seed, ep) in enumerate(job["episodes"]):
@@ -251,7 +257,7 @@ def _run_job(job: dict) -> list[dict]:
                              success=r["success"], steps=r["steps"], preset=policy.cfg.name,
                              init_state=ep % job["n_init"], target_lost=r["target_lost"],
                              target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2),
-                             weights_sha256=job.get("weights_sha256", "")))
+                             weights_sha256=job.get("weights_sha256", ""), **job.get("row_extra", {})))
     finally:
         env.close()
     return rows

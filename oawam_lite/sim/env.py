@@ -203,13 +203,16 @@ class LiberoEnv:
         depth: also render the agentview depth (`agentview_depth`, metric, and `agentview_intrinsics`);
             default: `cfg.pose_source == "camera"` and cameras on (the camera-frame poses of perception need it;
             a state-only env, as the expert's, renders nothing). depth=True with cameras=False is an error.
+        env_extra: more keyword arguments of LIBERO's env (LIBERO-plus's background variants pass
+            `scene_properties`, sim/liberoplus.py); none by default.
     """
 
     def __init__(self, suite: str, task: int | str, cfg: Config, cameras: bool = True,
                  fast_render: bool | None = None, camera_size: int | None = None, mesh_grid_mm: float | None = None,
                  bddl_file: str | Path | None = None, build_seed: int | None = None, wrist: bool = True,
-                 depth: bool | None = None) -> None:
+                 depth: bool | None = None, env_extra: dict | None = None) -> None:
         self.suite = suite
+        self.env_extra = dict(env_extra or {})  # more keyword arguments of LIBERO's env (e.g. scene_properties)
         self.wrist = bool(wrist)
         self.depth = (cfg.pose_source == "camera" and bool(cameras)) if depth is None else bool(depth)
         if self.depth and not cameras:
@@ -246,6 +249,7 @@ class LiberoEnv:
                 kw.update(camera_depths=[True] + [False] * (len(names) - 1))
         else:
             kw.update(has_offscreen_renderer=False, use_camera_obs=False)
+        kw.update(self.env_extra)
         return kw
 
     def _build(self) -> None:

@@ -6,8 +6,9 @@ the same seed picks the same files), and runs each once under LIBERO-plus's prot
 10 settle no-ops, the suite's step limit, the env's own success check (`evaluate.run_episode`). One job per variant
 (each needs its own env). Rows: `results.ROLLOUT_COLUMNS + ROLLOUT_EXTRA + LIBEROPLUS_EXTRA`, with axis
 `liberoplus_<axis>`, episode = LIBERO-plus's task id, level = LIBERO-plus's difficulty (0 when unknown),
-source `liberoplus`, task_file = LIBERO-plus's task name; an interrupted run resumes (the task ids a file holds for
-the same weights are skipped).
+source `liberoplus`, task_file = LIBERO-plus's task name, lp_params = the variant's parameters, error = why the policy
+did not act ('' normally; a LanguageError where the lite instruction parser finds no scene object in a paraphrase:
+a failed episode of 0 steps); an interrupted run resumes (the task ids a file holds for the same weights are skipped).
 """
 
 from __future__ import annotations
@@ -21,6 +22,27 @@ from .results import LIBEROPLUS_EXTRA, ROLLOUT_COLUMNS, ROLLOUT_EXTRA, _done_key
 COLUMNS = ROLLOUT_COLUMNS + ROLLOUT_EXTRA + LIBEROPLUS_EXTRA
 
 
+def _lp_job(job: dict) -> list[dict]:
+    """`evaluate._run_job` on one variant; a policy that refuses the variant's instruction (the lite instruction
+    parser finds no object of the scene in it: `language.LanguageError`) gets a failed row (steps 0) that says so
+    in `error`, as LIBERO-plus counts an episode its model does not act in."""
+    import time
+
+    from .evaluate import _run_job
+    from .language import LanguageError
+
+    t0 = time.time()
+    try:
+        return [dict(r, error="") for r in _run_job(job)]
+    except LanguageError as e:
+        (seed, ep), = job["episodes"]
+        return [dict(checkpoint=job["checkpoint_name"], variant=job["variant"], suite=job["suite"], task=job["task"],
+                     axis=job["row_axis"], level=job["level"], seed=seed, episode=ep, success=False, steps=0,
+                     preset=job["preset"], init_state=0, target_lost=False, target_attn=float("nan"),
+                     wall_s=round(time.time() - t0, 2), weights_sha256=job["weights_sha256"], **job["row_extra"],
+                     error=f"LanguageError: {str(e).split(' (objects')[0]}")]
+
+
 def pick(axis: str, episodes: int, tasks: Sequence[int], seed: int = 0, suite: str = "libero_object",
          levels: Sequence[int] | None = None) -> dict[int, list]:
     """{task: the first `episodes` of its runnable LIBERO-plus variants of `axis`, in a seeded shuffle}."""
@@ -31,18 +53,21 @@ def pick(axis: str, episodes: int, tasks: Sequence[int], seed: int = 0, suite: s
 
         raise ValueError(f"unknown LIBERO-plus axis '{axis}'.{did_you_mean(axis, liberoplus.AXES)} "
                          f"Valid: {list(liberoplus.AXES)}")
-    out = {}
+    out, why = {}, {}
     for t in tasks:
         vs = liberoplus.variants(suite, axis, tasks=[t], levels=levels)
         ok = [v for v in vs if not liberoplus.missing_assets(v)]
-        if not ok:
-            why = sorted({m for v in vs[:50] for m in liberoplus.missing_assets(v)})[:3]
-            raise liberoplus.LiberoPlusMissing(
-                f"none of LIBERO-plus's {len(vs)} {axis} variants of task {t} builds here"
-                + (f" (missing e.g. {why})" if why else "") + "; axes that run offline: "
-                + ", ".join(liberoplus.OFFLINE_AXES))
+        if not ok:  # a task none of whose variants builds here is left out, with a line saying so
+            why[t] = (len(vs), sorted({m for v in vs[:50] for m in liberoplus.missing_assets(v)})[:2])
+            print(f"[eval liberoplus] task {t}: none of its {len(vs)} {axis} variants builds here (missing e.g. "
+                  f"{why[t][1]}): left out")
+            continue
         random.Random(f"{seed}|{suite}|{t}|{axis}").shuffle(ok)
         out[t] = ok[:episodes]
+    if not out:
+        raise liberoplus.LiberoPlusMissing(
+            f"none of LIBERO-plus's {axis} variants of tasks {list(tasks)} builds here (missing e.g. "
+            f"{next(iter(why.values()))[1] if why else []}); axes that run offline: " + ", ".join(liberoplus.OFFLINE_AXES))
     return out
 
 
@@ -56,7 +81,7 @@ def evaluate_liberoplus(checkpoint: Path | str, axis: str, episodes: int = 2, ta
 
     from .checkpoint import read_meta, resolve
     from .config import SUITE_MAX_STEPS
-    from .evaluate import _BAR, _check_run, _checkpoint_name, _run_job, _run_jobs
+    from .evaluate import _BAR, _check_run, _checkpoint_name, _run_jobs
     from .sim import liberoplus
 
     folder = resolve(checkpoint)
@@ -71,7 +96,8 @@ def evaluate_liberoplus(checkpoint: Path | str, axis: str, episodes: int = 2, ta
         for v in vs:
             if (suite, row_axis, str(seed), str(v.lp_id)) in done:
                 continue
-            jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=_checkpoint_name(folder),
+            jobs.append(dict(fn=_lp_job, checkpoint=str(folder), checkpoint_name=_checkpoint_name(folder),
+                             variant=meta["variant"], preset=meta["preset"],
                              suite=suite, task=t, axis=row_axis, level=v.level, seed=seed, episodes=[(seed, v.lp_id)],
                              n_init=1, starts=[liberoplus.init_states(v)[0]],
                              max_steps=int(max_steps or SUITE_MAX_STEPS[suite]), video=None, weights_sha256=sha,

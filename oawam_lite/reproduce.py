@@ -85,6 +85,13 @@ def _refusal(row: pd.Series) -> str:
     if str(meta.get("weights_sha256", "")) != str(row["weights_sha256"]):
         return (f"checkpoint weights sha256 {meta.get('weights_sha256')} differ from the row's "
                 f"{row['weights_sha256']}")
+    if str(row.get("source", "")) == "liberoplus":  # a row of LIBERO-plus's own task files needs its package
+        from .sim import liberoplus
+
+        try:
+            liberoplus.data_root()
+        except liberoplus.LiberoPlusMissing as e:
+            return str(e)
     return ""
 
 
@@ -101,9 +108,18 @@ def _rerun(row: pd.Series, max_steps: int | None = None) -> dict:
     suite, task, level, seed, ep = str(row["suite"]), int(row["task"]), int(row["level"]), int(row["seed"]), int(row["episode"])
     demo = row["axis"] == "demo_init"
     env_axis = "none" if demo else str(row["axis"])
-    env = _make_env(suite, task, policy.cfg, env_axis, level, seed)
+    lp = str(row.get("source", "")) == "liberoplus"
+    if lp:  # LIBERO-plus's task file (evaluate_liberoplus.py): its env and its init state 0
+        from .sim import liberoplus
+
+        v = liberoplus.classify(str(row["task_file"]), suite, lp_id=ep)
+        env = liberoplus.make_env(v, policy.cfg, seed=seed, wrist=False)
+    else:
+        env = _make_env(suite, task, policy.cfg, env_axis, level, seed)
     try:
-        if demo:
+        if lp:
+            init = liberoplus.init_states(v)[0]
+        elif demo:
             starts = demo_init_states(read_meta(folder)["preset"], suite, task)
             init = starts[ep % len(starts)]
         else:

@@ -27,9 +27,10 @@ ROLLOUT_COLUMNS = ("checkpoint", "variant", "suite", "task", "axis", "level", "s
 # the checkpoint's weights (meta.json), which ties each row to the exact weights that produced it
 ROLLOUT_EXTRA = ("preset", "init_state", "target_lost", "target_attn", "wall_s", "weights_sha256")
 # rows of LIBERO-plus's own task files (oawam eval --source liberoplus): the rollout columns, then where the task came
-# from ('liberoplus'), its task file (LIBERO-plus's task name) and the variant's parameters read from it; their
-# `axis` is 'liberoplus_<axis>' and their `episode` LIBERO-plus's task id, so no kit axis cell mixes with them
-LIBEROPLUS_EXTRA = ("source", "task_file", "lp_params")
+# from ('liberoplus'), its task file (LIBERO-plus's task name), the variant's parameters read from it and why the
+# policy did not act ('' normally); their `axis` is 'liberoplus_<axis>' and their `episode` LIBERO-plus's task id, so
+# no kit axis cell mixes with them
+LIBEROPLUS_EXTRA = ("source", "task_file", "lp_params", "error")
 SWAP_COLUMNS = ("checkpoint", "variant", "preset", "suite", "task", "seed", "episode", "init_state", "target_slot",
                 "swap_slot", "target_name", "swap_name", "intervention", "horizon", "cosine", "residual_norm",
                 "disp_norm", "weights_sha256")

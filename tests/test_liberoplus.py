@@ -96,7 +96,8 @@ def test_a_camera_variant_builds_and_steps(root):
     """A camera variant in the kit's env: the agentview moved, LIBERO-plus's init state 0 set, a few steps run."""
     from oawam_lite.config import get_config
 
-    v = next(v for v in lp.variants(axis="camera", tasks=[0], root=root) if v.params["azimuth_deg"] >= 20)
+    v = max(lp.variants(axis="camera", tasks=[0], root=root),
+            key=lambda v: v.params["azimuth_deg"] % 360 + v.params["elevation_deg"])
     env = lp.make_env(v, get_config("lite"), wrist=False)
     try:
         m = env.sim.model._model

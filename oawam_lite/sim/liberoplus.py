@@ -9,14 +9,14 @@ env classes need LIBERO-plus's asset folder, which the wheel does not hold). Eac
 
 | axis | LIBERO-plus task name (libero_object) | what the kit does | runs here |
 |---|---|---|---|
-| camera | `<task>_view_<az>_<el>_<scale>_<roll>_<tilt>_initstate_0` | agentview moved as the package's floor scene moves it (`camera_pose`) | all |
-| robot | `<task>_view_0_0_100_0_0_initstate_<k>` | robot's `init_qpos` = the package's `OnTheGroundPanda<k>` (`robot_qpos`) | all |
-| language | `<task>_language_<n>_view_0_0_100_0_0_initstate_0` | the package's `<task>_language_<n>.bddl` (new instruction) | all |
-| noise | `<task>_view_0_0_100_0_0_initstate_0_noise_<n>` | agentview corrupted (`corrupt`: type (n-1)//10, severity (n-1)%10+1) | all |
-| layout | `<task>_level<L>_sample<s>` | the package's BDDL (displaced regions) and its init state | all |
-| layout | `<task>_add_<n>` | -- | none: LIBERO-plus's new objects |
-| light | `<task>_light_<n>` | -- | none: LIBERO-plus's light scene XMLs |
-| background | `<task>_table_<n>`, `<task>_tb_<n>` | -- | none: LIBERO-plus's textures |
+| camera | `<task>_view_<az>_<el>_<scale>_<roll>_<tilt>_initstate_0` | agentview moved as the package's floor scene moves it (`camera_pose`) | 396 of 396 |
+| robot | `<task>_view_0_0_100_0_0_initstate_<k>` | robot's `init_qpos` = the package's `OnTheGroundPanda<k>` (`robot_qpos`) | 398 of 398 |
+| language | `<task>_language_<n>_view_0_0_100_0_0_initstate_0` | the package's `<task>_language_<n>.bddl` (new instruction) | 354 of 354 |
+| noise | `<task>_view_0_0_100_0_0_initstate_0_noise_<n>` | agentview corrupted (`corrupt`: type (n-1)//10, severity (n-1)%10+1) | 422 of 422 |
+| layout | `<task>_level<L>_sample<s>` | the package's BDDL (displaced regions) and its init state | 195 of 195 |
+| layout | `<task>_add_<n>` | -- | 0 of 208: 13 new object models of LIBERO-plus's assets |
+| light | `<task>_light_<n>` | -- | 0 of 297: each its own scene XML of LIBERO-plus's assets |
+| background | `<task>_table_<n>`, `<task>_tb_<n>` | the base task in a scene with the variant's floor / wall styles | 62 of 248 (the rest: textures of LIBERO-plus's assets) |
 
 `missing_assets(v)` names, per variant, what the kit's assets lack (an object model, a scene XML, a texture);
 `summary()` counts the variants per axis. The protocol is LIBERO-plus's: one episode per task variant, from init
@@ -110,7 +110,7 @@ def task_names(suite: str = "libero_object", root: Path | None = None) -> list[s
 @lru_cache(maxsize=4)
 def _levels(path: str) -> dict[tuple[str, str], int]:
     d = json.loads(Path(path).read_text())
-    return {(s, e["name"]): int(e["difficulty_level"]) for s, rows in d.items() for e in rows}
+    return {(s, e["name"]): int(e.get("difficulty_level") or 0) for s, rows in d.items() for e in rows}
 
 
 def difficulty(suite: str, name: str) -> int:

@@ -465,3 +465,25 @@ def test_learning_curves_plot_the_rates_of_their_rows(tmp_path):
     assert pts.iloc[-1][["k", "n", "pct"]].tolist() == [4, 10, 40.0] and pts.iloc[-1]["lo"] < 40 < pts.iloc[-1]["hi"]
     with pytest.raises(ValueError, match="point without rows"):
         plot_learning_curves({"u": {"V0": [(1, rows(0, 0))]}}, tmp_path / "x.png")
+
+
+def test_table2_shows_liberoplus_task_files_beside_the_kit_axes(tmp_path):
+    res = tmp_path / "r"
+    rows = _rollouts("V0", "none", 8, 10) + _rollouts("V0", "camera", 6, 20)
+    append_rows(res / "eval_V0.csv", rows, COLS)
+    lp = _rollouts("V0", "liberoplus_camera", 1, 4) + _rollouts("V0", "liberoplus_robot", 0, 3)
+    append_rows(res / "liberoplus" / "eval_V0.csv", lp, COLS)
+    t2 = _render(res)["t2"]
+    kit, _, lp_part = t2.partition("## The same policies on LIBERO-plus's own task files")
+    assert lp_part, "no LIBERO-plus section"
+    v0 = next(line for line in lp_part.splitlines() if line.startswith("| V0 |"))
+    assert str(Rate(1, 4)) in v0 and str(Rate(0, 3)) in v0  # its own rows, not the kit's camera rows
+    assert str(Rate(6, 20)) not in v0 and "cannot run here" in v0  # light: no rows, and why
+    assert "liberoplus/eval_V0.csv" in lp_part and "scene XML" in lp_part
+    kit_v0 = next(line for line in kit.splitlines() if line.startswith("| V0 |"))
+    assert str(Rate(6, 20)) in kit_v0 and str(Rate(1, 4)) not in kit_v0  # the kit's table keeps its own rows
+    assert "outside the paper's seven" not in t2  # LIBERO-plus rows are shown, not listed as unknown axes
+    # without LIBERO-plus rows there is no such section
+    res2 = tmp_path / "r2"
+    append_rows(res2 / "eval_V0.csv", rows, COLS)
+    assert "LIBERO-plus's own task files" not in _render(res2)["t2"]

@@ -112,15 +112,16 @@ def _done_keys(out_csv: Path | str | None, sha: str, columns: Sequence[str], key
 
 # ---- reading a result folder -----------------------------------------------------------------------------------
 # folders of a result tree whose rows are not the shipped checkpoints' table rows (scratch runs, learning-curve
-# snapshots, studies of another inference setting such as `oawam eval --replan`): the tables, the reproduction
-# check and the report's copy of the shipped rows all leave them out
-NOT_SHIPPED_FOLDERS = ("tmp", "learning_curve", "studies")
+# snapshots, studies of another inference setting such as `oawam eval --replan`, the family being retrained on
+# today's demos in checkpoints/regen/ until it becomes the shipped one): the tables, the reproduction check and the
+# report's copy of the shipped rows all leave them out
+NOT_SHIPPED_FOLDERS = ("tmp", "learning_curve", "studies", "regen")
 
 
 def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, list[str]]:
     """Every CSV under `results` whose header holds `columns`, concatenated; plus their file names. Folders
-    named in NOT_SHIPPED_FOLDERS (`tmp`, `learning_curve`, `studies`: rows that are not the shipped checkpoints'
-    table rows) are skipped.
+    named in NOT_SHIPPED_FOLDERS (`tmp`, `learning_curve`, `studies`, `regen`: rows that are not the shipped
+    checkpoints' table rows) are skipped.
 
     A row repeated by a rerun (same identity columns) is kept once (the last), so appending a rerun never
     double-counts episodes.

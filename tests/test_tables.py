@@ -166,12 +166,13 @@ def test_rerun_rows_are_counted_once(tmp_path):
 
 
 def test_learning_curve_rows_stay_out_of_the_tables(tmp_path):
-    """Snapshots of a variant (rows under learning_curve/) and studies of another inference setting (studies/)
-    must not mix into the shipped checkpoint's rate."""
+    """Snapshots of a variant (rows under learning_curve/), studies of another inference setting (studies/) and
+    the family being retrained on other demos (regen/) must not mix into the shipped checkpoint's rate."""
     res = tmp_path / "r"
     append_rows(res / "eval_V0.csv", _rollouts("V0", "none", 1, 4), COLS)
     append_rows(res / "learning_curve" / "eval_V0_step500.csv", _rollouts("V0", "none", 4, 4), COLS)
     append_rows(res / "studies" / "eval_V0_replan8.csv", _rollouts("V0", "none", 4, 4), COLS)
+    append_rows(res / "regen" / "eval_V0_libero_object.csv", _rollouts("V0", "none", 3, 4), COLS)  # other data
     ro = load_results(res)["rollouts"][0]
     assert len(ro) == 4 and int(ro["success"].sum()) == 1
 

@@ -99,6 +99,7 @@ def _rerun(row: pd.Series, max_steps: int | None = None) -> dict:
     """Re-run one shipped episode in this process; its success, steps and target attention."""
     from .checkpoint import read_meta, resolve
     from .evaluate import _make_env, _policy_for, demo_init_states, episode_seed, run_episode
+    from .language import LanguageError
     from .paths import REPO
     from .sim.env import fixed_init_states
 
@@ -128,7 +129,13 @@ def _rerun(row: pd.Series, max_steps: int | None = None) -> dict:
 
         # the seed formula uses the axis the rows were run under: 'none' for demo-init rows (evaluate.evaluate)
         s = episode_seed(seed, suite, task, env_axis, level, ep)
-        r = run_episode(env, policy, suite, task, init, s, int(max_steps or SUITE_MAX_STEPS[suite]))
+        try:
+            r = run_episode(env, policy, suite, task, init, s, int(max_steps or SUITE_MAX_STEPS[suite]))
+        except LanguageError:
+            if not lp:
+                raise
+            # evaluate_liberoplus writes a paraphrase the lite parser refuses as a failed 0-step episode
+            return dict(success=False, steps=0, target_attn=float("nan"))
     finally:
         env.close()
     return dict(success=bool(r["success"]), steps=int(r["steps"]), target_attn=float(f"{r['target_attn']:.4g}"))
@@ -157,28 +164,36 @@ def reproduce(results: Path | str, n: int = 20, seed: int = 0, out_csv: Path | s
     # the sampled rows, grouped by checkpoint so that each policy is loaded once (the sample itself is unchanged)
     picked = sample_rows(rows, n, seed).sort_values(["checkpoint", "source_file", "line"], kind="stable")
     out = []
+    if out_csv is not None:  # written row by row, so an interrupted check keeps the episodes it re-ran
+        Path(out_csv).unlink(missing_ok=True)
     for _, row in tqdm(picked.iterrows(), total=len(picked), desc="reproduce shipped episodes", unit="ep",
                        disable=not progress):
         base = {c: row[c] for c in ("source_file", "line", "checkpoint", "variant", "suite", "task", "axis", "level",
                                     "seed", "episode", "success", "steps", "target_attn")}
         why = _refusal(row)
-        if why:
-            out.append(dict(base, status="refused", rerun_success="", rerun_steps="", rerun_target_attn="",
-                            wall_s=0.0, why=why))
-            continue
         t0 = time.time()
-        r = _rerun(row, max_steps)
-        diff = [k for k in ("success", "steps", "target_attn") if not _same(_as(row[k], k), r[k])]
-        out.append(dict(base, status="match" if not diff else "mismatch", rerun_success=r["success"],
-                        rerun_steps=r["steps"], rerun_target_attn=r["target_attn"], wall_s=round(time.time() - t0, 2),
-                        why="" if not diff else "differs in " + ", ".join(diff)))
+        if why:
+            res = dict(base, status="refused", rerun_success="", rerun_steps="", rerun_target_attn="", wall_s=0.0,
+                       why=why)
+        else:
+            try:
+                r = _rerun(row, max_steps)
+            except Exception as e:  # one episode that cannot be re-run is reported, the others still run
+                res = dict(base, status="error", rerun_success="", rerun_steps="", rerun_target_attn="",
+                           wall_s=round(time.time() - t0, 2), why=f"{type(e).__name__}: {str(e)[:300]}")
+            else:
+                diff = [k for k in ("success", "steps", "target_attn") if not _same(_as(row[k], k), r[k])]
+                res = dict(base, status="match" if not diff else "mismatch", rerun_success=r["success"],
+                           rerun_steps=r["steps"], rerun_target_attn=r["target_attn"],
+                           wall_s=round(time.time() - t0, 2), why="" if not diff else "differs in " + ", ".join(diff))
+        out.append(res)
+        if out_csv is not None:
+            append_rows(out_csv, [res], REPRO_COLUMNS)
     df = pd.DataFrame(out, columns=list(REPRO_COLUMNS))
-    if out_csv is not None:
-        Path(out_csv).unlink(missing_ok=True)
-        append_rows(out_csv, out, REPRO_COLUMNS)
     k = int((df["status"] == "match").sum())
     print(f"[reproduce] {k} of {len(df)} re-run shipped episodes match their rows exactly "
-          f"(success, steps, target attention); {int((df['status'] == 'refused').sum())} refused")
+          f"(success, steps, target attention); {int((df['status'] == 'refused').sum())} refused, "
+          f"{int((df['status'] == 'error').sum())} could not be re-run")
     for _, r in df[df["status"] != "match"].iterrows():
         print(f"[reproduce]   {r['status']}: {r['source_file']} line {r['line']} ({r['variant']} task {r['task']} "
               f"{r['axis']}/{r['level']} seed {r['seed']} episode {r['episode']}): {r['why']}"
@@ -202,7 +217,7 @@ def markdown(df: pd.DataFrame) -> str:
              "| file | line | variant | task | axis | level | episode | shipped success / steps | re-run | status |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for _, r in df.iterrows():
-        rerun = f"{r['rerun_success']} / {r['rerun_steps']}" if r["status"] != "refused" else r["why"]
+        rerun = f"{r['rerun_success']} / {r['rerun_steps']}" if r["status"] not in ("refused", "error") else r["why"]
         lines.append(f"| {r['source_file']} | {r['line']} | {r['variant']} | {r['task']} | {r['axis']} | {r['level']} "
                      f"| {r['episode']} | {r['success']} / {r['steps']} | {rerun} | {r['status']} |")
     return "\n".join(lines) + "\n"

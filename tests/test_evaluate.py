@@ -201,6 +201,18 @@ def test_reproduction_check_matches_reruns_and_names_mismatches_and_refusals(deb
     assert df.loc[3, "status"] == "refused" and "0" * 64 in df.loc[3, "why"]
     assert "eval_V0.csv line 2" in out and "eval_V0.csv line 3" in out
     assert "0 of 2" in markdown(df.reset_index())
+    # a row whose episode cannot be re-run (here: a task the suite does not have) is reported as such, the other rows
+    # still run, and the comparison file keeps every row checked
+    task_col = text[0].split(",").index("task")
+    cells = text[1].split(",")
+    cells[task_col] = "99"
+    text[1] = ",".join(cells)
+    (res / "eval_V0.csv").write_text("\n".join(text) + "\n")
+    df = reproduce(res, n=2, out_csv=tmp_path / "repro2.csv", progress=False, max_steps=8).set_index("line")
+    assert df.loc[2, "status"] == "error" and "task index 99" in df.loc[2, "why"]
+    assert df.loc[3, "status"] == "refused"
+    assert len(pd.read_csv(tmp_path / "repro2.csv")) == 2
+    assert "1 could not be re-run" in capsys.readouterr().out
     # the sample is spread over (variant, axis) cells before it takes a second row of any cell
     fake = pd.DataFrame({"variant": ["V0"] * 5 + ["V1"], "axis": ["none"] * 6})
     assert set(sample_rows(fake, 2)["variant"]) == {"V0", "V1"}

@@ -111,3 +111,22 @@ def test_a_camera_variant_builds_and_steps(root):
         env.close()
     with pytest.raises(lp.LiberoPlusMissing, match=r"missing scene 'scenes/lights/.*not on PyPI"):
         lp.make_env(lp.variants(axis="light", tasks=[0], root=root)[0], get_config("lite"))
+
+
+@pytest.mark.sim
+def test_reproduction_of_a_refused_paraphrase_is_its_failed_0_step_row(root):
+    """`make report`'s re-run of a shipped LIBERO-plus language row whose paraphrase the lite parser refuses gives
+    what `oawam eval --source liberoplus` wrote (failed, 0 steps, no attention), instead of raising."""
+    import pandas as pd
+
+    from oawam_lite.paths import REPO
+    from oawam_lite.reproduce import _rerun
+
+    rows = pd.read_csv(REPO / "data/results/liberoplus/eval_V0_libero_object.csv")
+    refused = rows[rows["error"].fillna("").str.startswith("LanguageError")]
+    if refused.empty:
+        pytest.skip("no shipped LIBERO-plus row with a refused paraphrase")
+    row = refused.iloc[0]
+    assert int(row["steps"]) == 0 and not bool(row["success"])
+    r = _rerun(row)
+    assert r["success"] is False and r["steps"] == 0 and np.isnan(r["target_attn"])

@@ -108,7 +108,8 @@ def test_default_env_builds_no_depth():
 
     from oawam_lite.sim.env import LiberoEnv
 
-    me = SimpleNamespace(camera_size=64, bddl_file="x.bddl", cameras=True, wrist=False, depth=False)
+    me = SimpleNamespace(camera_size=64, bddl_file="x.bddl", cameras=True, wrist=False, depth=False,
+                         env_extra={})
     assert "camera_depths" not in LiberoEnv.env_kwargs(me)
     me.depth = True
     assert LiberoEnv.env_kwargs(me)["camera_depths"] == [True]

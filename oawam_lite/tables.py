@@ -53,6 +53,7 @@ from .results import (
     load_results,
     variants,
 )
+from .sim.liberoplus import row_axis
 from .sim.perturb import AXES
 from .stats import (
     NOT_RUN,
@@ -251,7 +252,7 @@ def table2(ro: pd.DataFrame, names: list[str], results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-LP_AXIS_PREFIX = "liberoplus_"  # rows of LIBERO-plus's own task files (`oawam eval --source liberoplus`)
+LP_AXIS_PREFIX = row_axis("")  # rows of LIBERO-plus's own task files (`oawam eval --source liberoplus`)
 # why an axis of LIBERO-plus's own files has no rows here (docs/evaluation.md, "LIBERO-plus's own tasks")
 LP_CANNOT_RUN = {"light": "each of its 297 libero_object tasks names its own scene XML, in LIBERO-plus's assets only "
                           "(not on PyPI)"}
@@ -268,7 +269,7 @@ def _liberoplus_section(ro: pd.DataFrame) -> list[str]:
     for v in variants(lp):
         row = {"variant (kit, measured)": v}
         for a in AXES:
-            r = axis_rate(ro, v, LP_AXIS_PREFIX + a)
+            r = axis_rate(ro, v, row_axis(a))
             row[a] = str(r) if r.n or a not in LP_CANNOT_RUN else "cannot run here"
         rows.append(row)
     files = sorted(set(lp["source_file"])) if "source_file" in lp.columns else []

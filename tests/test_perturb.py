@@ -129,3 +129,24 @@ def test_clear_restores_the_scene():
         perturb.apply(env, "camera", 5, seed=1)  # a cleared env takes a new level
     finally:
         env.close()
+
+
+@pytest.mark.sim
+def test_layout_episode_does_not_depend_on_the_episodes_before_it():
+    """A layout-perturbed fixed init state loads the same state whatever was run before it in the env (the
+    distractor relocation used one generator for every reset: task 7, level 3, init 1 took 174 steps after init
+    0 and 172 in a fresh env). The placement sampler is seeded per episode, as `evaluate.run_episode` seeds it."""
+    from oawam_lite.sim.env import LiberoEnv
+
+    env = LiberoEnv("libero_object", 7, get_config("debug"), cameras=False)
+    try:
+        perturb.apply(env, "layout", 3, seed=0)
+        first = {k: env.reset(init_state=k, seed=100 + k) and env.get_flat_state() for k in (1, 2)}
+        env.reset(init_state=0, seed=100)
+        for _ in range(5):
+            env.step(np.array([0.3, 0, 0, 0, 0, 0, -1.0]))
+        for k in (2, 1):  # other order, after an episode
+            env.reset(init_state=k, seed=100 + k)
+            np.testing.assert_array_equal(env.get_flat_state(), first[k])
+    finally:
+        env.close()

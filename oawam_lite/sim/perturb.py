@@ -26,6 +26,7 @@ model-parameter axes persist across resets (`hard_reset=False`). None is used in
 from __future__ import annotations
 
 import re
+import zlib
 from collections.abc import Callable
 
 import numpy as np
@@ -278,13 +279,16 @@ def _layout(env, level: int, rng, seed: int) -> dict:
             if attempt == 5:
                 raise RuntimeError(f"layout level {level}: could not place {level} distractors in {env!r}") from None
     new_joints, _, _ = _joint_table(env.sim)
-    keep_rng = np.random.default_rng(seed)
 
     def adapt(flat: np.ndarray) -> np.ndarray:
         """LIBERO's fixed init state of the original model -> the rebuilt model's state."""
         if flat.shape[0] != 1 + old_nq + old_nv:
             return flat
         new = env.get_flat_state().copy()  # distractors where the sampler put them
+        # the relocation draws are a function of (run seed, this init state) alone: one generator shared by every
+        # reset made an episode depend on the episodes run before it in the same env (found by the reproduction
+        # check: task 7, layout 3, episode 1 took 174 steps after episode 0 and 172 in a fresh env)
+        keep_rng = np.random.default_rng([int(seed) % 2**32, zlib.crc32(np.ascontiguousarray(flat).tobytes())])
         nq_new = env.sim.model._model.nq
         new[0] = flat[0]
         for n, (qa, nq, da, nv) in old_joints.items():

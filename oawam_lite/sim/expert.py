@@ -53,6 +53,12 @@ class ExpertParams:
     # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
     # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
     push_flat: bool = False
+    # where a region's extent comes from: "model" reads MuJoCo's site_size, which robosuite shrinks to 1e-8 in every
+    # env with segmentation cameras (robot_env.py: "a hacky way to prevent them from being rendered in the
+    # segmentation mask"), so with cameras an "in" region's floor is its centre and a push goal box a point: the
+    # lite demos were made that way, and the expert success tables (no cameras) saw the real sizes. "libero":
+    # LIBERO's own region sizes (`object_sites_dict[site].size`, what its success check reads), with cameras or not.
+    site_sizes: str = "model"
 
 
 # ---------------------------------------------------------------------------------- geometry
@@ -126,12 +132,23 @@ def xy_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return centre, axes, hi - lo
 
 
-def site_box(env, site: str) -> tuple[np.ndarray, np.ndarray]:
-    """(centre (3,), world half-extents (3,)) of a site, as LIBERO's `in_box` treats it."""
+def site_box(env, site: str, sizes: str = "model") -> tuple[np.ndarray, np.ndarray]:
+    """(centre (3,), world half-extents (3,)) of a site, as LIBERO's `in_box` treats it. `sizes`: "model" (MuJoCo's
+    site_size: 1e-8 in an env with segmentation cameras) or "libero" (LIBERO's own size of the region, cameras or
+    not; `ExpertParams.site_sizes` says why both exist)."""
     m, d = env.sim.model._model, env.sim.data._data
     sid = m.site(site).id
     mat = d.site_xmat[sid].reshape(3, 3)
-    return np.array(d.site_xpos[sid]), np.abs(mat @ m.site_size[sid])
+    if sizes == "model":
+        size = m.site_size[sid]
+    elif sizes == "libero":
+        region = env.raw.object_sites_dict.get(site)
+        if region is None:
+            raise KeyError(f"site_box: {site!r} is not one of LIBERO's regions ({sorted(env.raw.object_sites_dict)})")
+        size = np.asarray(region.size, dtype=np.float64)
+    else:
+        raise ValueError(f"site_box: sizes must be 'model' or 'libero', got {sizes!r}")
+    return np.array(d.site_xpos[sid]), np.abs(mat @ size)
 
 
 def collision_geoms(m, bodies: set[int] | None = None, exclude: set[int] = frozenset()) -> list[int]:
@@ -214,6 +231,8 @@ class ScriptedExpert:
     def __init__(self, env, params: ExpertParams | None = None) -> None:
         self.env = env
         self.p = params or ExpertParams()
+        if self.p.site_sizes not in ("model", "libero"):
+            raise ValueError(f"ExpertParams.site_sizes must be 'model' or 'libero', got {self.p.site_sizes!r}")
         self.goal = [tuple(g) for g in env.raw.parsed_problem["goal_state"]]
         self.plan = self._make_plan()
         self.done = False
@@ -586,7 +605,7 @@ class ScriptedExpert:
         centre, axes, ext = xy_frame(pts)
         if ext.min() <= MAX_OPENING:
             return False
-        c, half = site_box(self.env, target)
+        c, half = site_box(self.env, target, self.p.site_sizes)
         return abs(c[2] + half[2] - pts[:, 2].min()) < 0.02
 
     def push(self, obj: str, target: str, max_steps: int = 200, goal_box=None) -> Iterator[np.ndarray]:
@@ -600,7 +619,7 @@ class ScriptedExpert:
         half-extents (3,)) replaces the target site's box; `target` then only names the goal in messages.
         """
         env = self.env
-        goal, half = site_box(env, target) if goal_box is None else goal_box
+        goal, half = site_box(env, target, self.p.site_sizes) if goal_box is None else goal_box
         self.phase = f"push {obj}"
         resets, contact, z_push, d = -1, None, None, np.zeros(2)
         for _ in range(max_steps):
@@ -689,7 +708,7 @@ class ScriptedExpert:
         m = env.sim.model._model
         names = [m.site(i).name for i in range(m.nsite)]
         if target in names:
-            c, half = site_box(env, target)
+            c, half = site_box(env, target, p.site_sizes)
             floor = c[2] - half[2] if pred == "in" else c[2]
             owner = target.split("_")[0]
             surround = [o for o in list(env.raw.objects_dict) + list(env.raw.fixtures_dict) if target.startswith(o)]

@@ -113,13 +113,12 @@ def _rerun(row: pd.Series, max_steps: int | None = None) -> dict:
     if lp:  # LIBERO-plus's task file (evaluate_liberoplus.py): its env and its init state 0
         from .sim import liberoplus
 
-        v = liberoplus.classify(str(row["task_file"]), suite, lp_id=ep)
-        env = liberoplus.make_env(v, policy.cfg, seed=seed, wrist=False)
+        env, lp_init, _ = liberoplus.episode_env(str(row["task_file"]), suite, ep, policy.cfg, seed=seed, wrist=False)
     else:
         env = _make_env(suite, task, policy.cfg, env_axis, level, seed)
     try:
         if lp:
-            init = liberoplus.init_states(v)[0]
+            init = lp_init
         elif demo:
             starts = demo_init_states(read_meta(folder)["preset"], suite, task)
             init = starts[ep % len(starts)]

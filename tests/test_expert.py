@@ -110,19 +110,18 @@ def test_open_drawer_first_pushes_the_bowl_out_from_under_the_drawer():
 
 
 @pytest.mark.sim
-def test_region_sizes_with_cameras_and_the_lite_demos_pin():
-    """robosuite shrinks every site to 1e-8 in an env with segmentation cameras; `site_sizes="libero"` reads LIBERO's
-    own region sizes, so the expert plans the same episode with cameras as without (the same final state), while
-    the default ("model", what the lite demonstrations were made with) keeps the shrunk sites: libero_object task 0,
-    seed 100006 fails with cameras (the soup released from the region's centre height lands on the rim) and
-    succeeds without. The default is pinned: the regen family was trained on demos made that way, and a new machine
-    must make the same demos to resume it."""
+def test_region_sizes_do_not_depend_on_the_cameras():
+    """robosuite shrinks every site to 1e-8 in an env with segmentation cameras; the expert reads LIBERO's own region
+    sizes (`site_sizes="libero"`, the default), so it plans the same episode with cameras as without (the same final
+    state). `site_sizes="model"` (the shrunk sites: how every demo set before 2026-12-18 was made) is kept to
+    reproduce those demos: libero_object task 0, seed 100006 then fails with cameras (the soup, released from the
+    region's centre height, lands on the rim) and succeeds without."""
     from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.sim.expert import ExpertParams, ScriptedExpert, run_episode, site_box
 
     cfg = get_config("lite")
     out = {}
-    for cams, sizes in ((False, "model"), (True, "libero"), (True, "model")):
+    for cams, sizes in ((False, "libero"), (True, "libero"), (True, "model")):
         env = LiberoEnv("libero_object", 0, cfg, cameras=cams, mesh_grid_mm=0.0)
         try:
             if not cams:
@@ -133,11 +132,11 @@ def test_region_sizes_with_cameras_and_the_lite_demos_pin():
                 env.reset(seed=100006)
                 assert np.abs(site_box(env, "basket_1_contain_region")[1]).max() < 1e-7  # the shrunk site
                 assert site_box(env, "basket_1_contain_region", "libero")[1][2] > 0.05  # LIBERO's region
-            r = run_episode(env, seed=100006, max_steps=cfg.demo_max_steps, noise=cfg.demo_noise,
-                            params=ExpertParams(site_sizes=sizes))
+            params = None if sizes == "libero" else ExpertParams(site_sizes=sizes)  # None: the default
+            r = run_episode(env, seed=100006, max_steps=cfg.demo_max_steps, noise=cfg.demo_noise, params=params)
             out[cams, sizes] = (r["success"], r["steps"], env.get_flat_state())
         finally:
             env.close()
-    assert out[False, "model"][:2] == out[True, "libero"][:2] == (True, 175)
-    np.testing.assert_array_equal(out[False, "model"][2], out[True, "libero"][2])
+    assert out[False, "libero"][:2] == out[True, "libero"][:2] == (True, 175)
+    np.testing.assert_array_equal(out[False, "libero"][2], out[True, "libero"][2])
     assert out[True, "model"][:2] == (False, 175)

@@ -220,3 +220,26 @@ def test_mesh_grid_changes_the_render_only():
         assert (seg0 == seg4).mean() > 0.99
     with pytest.raises(ValueError, match="mesh_grid_mm"):
         get_config("lite", mesh_grid_mm=-1.0)
+
+
+def test_demo_file_of_another_expert_site_sizes_is_refused(tmp_path):
+    """A task file whose demos the expert made with other region sizes (`expert_site_sizes`; absent: the shrunk sites
+    of every demo set before 2026-12-18) is refused by name instead of being reused or extended, and is kept."""
+    import h5py
+
+    from oawam_lite.data import DatasetError
+    from oawam_lite.sim.demos import _check_site_sizes
+
+    for made, refused in (("libero", False), ("model", True), (None, True)):
+        path = tmp_path / f"{made}_demo.hdf5"
+        with h5py.File(path, "w") as f:
+            g = f.create_group("data")
+            if made is not None:
+                g.attrs["expert_site_sizes"] = made
+        if refused:
+            with pytest.raises(DatasetError, match=r"expert_site_sizes.*is 'model', but today's expert reads region "
+                                                   r"sizes as 'libero'.*delete the file"):
+                _check_site_sizes(path)
+            assert path.exists()
+        else:
+            _check_site_sizes(path)

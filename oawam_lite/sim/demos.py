@@ -26,7 +26,7 @@ import numpy as np
 from ..config import Config
 from ..data import DatasetError, merge_demo_files, num_demos, read_demo, write_demo_file
 from .env import LiberoEnv, resolve_task, task_names
-from .expert import run_episode
+from .expert import ExpertParams, run_episode
 
 
 def episode_seed(seed: int, task_id: int, k: int) -> int:
@@ -84,7 +84,26 @@ def file_attributes(env: LiberoEnv, cfg: Config) -> dict:
         macros_image_convention="upright",  # the kit stores frames upright; LIBERO's own files say "opengl"
         suite=env.suite, task_name=env.task_name, task_id=env.task_id, instruction=env.instruction,
         preset=cfg.name, camera_size=env.camera_size, fast_render=env.fast_render,
+        expert_site_sizes=ExpertParams().site_sizes,  # how the expert read region extents (expert.ExpertParams)
     )
+
+
+def _check_site_sizes(path: Path) -> None:
+    """Refuse a task file whose demos the expert made with another `site_sizes` than today's (a file without the
+    attribute was written before it existed, with "model": robosuite's shrunk sites under the cameras)."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            made = f["data"].attrs.get("expert_site_sizes", "model")
+    except (OSError, KeyError):
+        return  # not readable: the checks below say so
+    made = made.decode() if isinstance(made, bytes) else str(made)
+    want = ExpertParams().site_sizes
+    if made != want:
+        raise DatasetError(path, "data.attrs['expert_site_sizes']",
+                           f"is {made!r}, but today's expert reads region sizes as {want!r} (sim/expert.py "
+                           "ExpertParams.site_sizes): these demos are another data set; delete the file to regenerate")
 
 
 def _valid_file(path: Path, per_task: int) -> bool:
@@ -139,6 +158,7 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
     kept: list[tuple[tuple[Path, int], dict]] = []  # demos of an existing, smaller task file: kept first, as they are
     kept_failures = 0
     if final.exists():
+        _check_site_sizes(final)
         if _valid_file(final, per_task):
             _already_there(progress, per_task)
             return final

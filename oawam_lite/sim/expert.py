@@ -53,12 +53,12 @@ class ExpertParams:
     # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
     # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
     push_flat: bool = False
-    # where a region's extent comes from: "model" reads MuJoCo's site_size, which robosuite shrinks to 1e-8 in every
-    # env with segmentation cameras (robot_env.py: "a hacky way to prevent them from being rendered in the
-    # segmentation mask"), so with cameras an "in" region's floor is its centre and a push goal box a point: the
-    # lite demos were made that way, and the expert success tables (no cameras) saw the real sizes. "libero":
-    # LIBERO's own region sizes (`object_sites_dict[site].size`, what its success check reads), with cameras or not.
-    site_sizes: str = "model"
+    # where a region's extent comes from: "libero" reads LIBERO's own region sizes (`object_sites_dict[site].size`,
+    # what its success check reads), with cameras or not. "model" reads MuJoCo's site_size, which robosuite shrinks
+    # to 1e-8 in every env with segmentation cameras (robot_env.py: "a hacky way to prevent them from being rendered
+    # in the segmentation mask"), so with cameras an "in" region's floor is its centre and a push goal box a point:
+    # every demo set before 2026-12-18 was made that way (demo files record it: data.attrs['expert_site_sizes'])
+    site_sizes: str = "libero"
 
 
 # ---------------------------------------------------------------------------------- geometry

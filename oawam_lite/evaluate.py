@@ -236,8 +236,8 @@ def _run_job(job: dict) -> list[dict]:
     if job.get("liberoplus"):  # one of LIBERO-plus's own task files (evaluate_liberoplus.py): its env and init state
         from .sim import liberoplus
 
-        env, _, _ = liberoplus.episode_env(job["liberoplus"], job["suite"], job["episodes"][0][1], policy.cfg,
-                                           seed=job["seed"], wrist=False, mesh_grid_mm=job.get("mesh_grid_mm"))
+        env, _ = liberoplus.episode_env(job["liberoplus"], job["suite"], job["episodes"][0][1], policy.cfg,
+                                        seed=job["seed"], wrist=False, mesh_grid_mm=job.get("mesh_grid_mm"))
     else:
         env = _make_env(job["suite"], job["task"], policy.cfg, job["axis"], job["level"], job["seed"],
                         job.get("mesh_grid_mm"))

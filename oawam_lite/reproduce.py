@@ -113,7 +113,7 @@ def _rerun(row: pd.Series, max_steps: int | None = None) -> dict:
     if lp:  # LIBERO-plus's task file (evaluate_liberoplus.py): its env and its init state 0
         from .sim import liberoplus
 
-        env, lp_init, _ = liberoplus.episode_env(str(row["task_file"]), suite, ep, policy.cfg, seed=seed, wrist=False)
+        env, lp_init = liberoplus.episode_env(str(row["task_file"]), suite, ep, policy.cfg, seed=seed, wrist=False)
     else:
         env = _make_env(suite, task, policy.cfg, env_axis, level, seed)
     try:

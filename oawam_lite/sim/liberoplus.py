@@ -369,11 +369,11 @@ def init_states(v: Variant) -> np.ndarray:
 
 
 def episode_env(name: str, suite: str, lp_id: int, cfg, seed: int = 0, **env_kw):
-    """(env, init state, variant) of one LIBERO-plus episode, its task file `name`: the env `make_env` builds and
+    """(env, init state) of one LIBERO-plus episode, its task file `name`: the env `make_env` builds and
     LIBERO-plus's init state 0 of the variant. `oawam eval --source liberoplus` runs it, the reproduction check
     re-runs it (`reproduce._rerun`), both through here."""
     v = classify(name, suite, lp_id=lp_id)
-    return make_env(v, cfg, seed=seed, **env_kw), init_states(v)[0], v
+    return make_env(v, cfg, seed=seed, **env_kw), init_states(v)[0]
 
 
 # ---------------------------------------------------------------------------------- the changes, in the kit's code

@@ -127,6 +127,10 @@ def _missing(what: str, results: Path, how: str) -> str:
 
 
 def _sources(names: Sequence[str], df: pd.DataFrame) -> str:
+    """The source line under a table: how many rows it shows and from which files. Where the rows say their file
+    (`source_file`, set by `results.load_results`), only the files of these rows are named, not every file read."""
+    if "source_file" in df and len(df):
+        names = sorted(set(df["source_file"].astype(str)))
     ck = sorted(set(df["checkpoint"].astype(str))) if "checkpoint" in df and len(df) else []
     return (f"Source: {len(df)} rows of `{'`, `'.join(names)}` (in the result folder these tables were rendered from)"
             + (f"; checkpoints: {', '.join(f'`{c}`' for c in ck)}." if ck else "."))
@@ -219,7 +223,7 @@ def table2(ro: pd.DataFrame, names: list[str], results: Path) -> str:
             row["levels"] = ";".join(f"{a}:{','.join(str(x) for x in sorted(set(pert[(pert['variant'] == v) & (pert['axis'] == a)]['level'])))}"
                                      for a in AXES if axis_rate(ro, v, a).n)
             rows.append(row)
-        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, pert), ""]
+        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, pert[pert["axis"].isin(AXES)]), ""]
         lines += _liberoplus_section(ro)
         other = sorted(a for a in set(pert["axis"]) - set(AXES) if not str(a).startswith(LP_AXIS_PREFIX))
         if other:

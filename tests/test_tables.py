@@ -484,6 +484,8 @@ def test_table2_shows_liberoplus_task_files_beside_the_kit_axes(tmp_path):
     kit_v0 = next(line for line in kit.splitlines() if line.startswith("| V0 |"))
     assert str(Rate(6, 20)) in kit_v0 and str(Rate(1, 4)) not in kit_v0  # the kit's table keeps its own rows
     assert "outside the paper's seven" not in t2  # LIBERO-plus rows are shown, not listed as unknown axes
+    src = next(line for line in kit.splitlines() if line.startswith("Source:"))
+    assert src.startswith("Source: 20 rows of `eval_V0.csv`")  # the kit's camera rows, not LIBERO-plus's 7 as well
     # without LIBERO-plus rows there is no such section
     res2 = tmp_path / "r2"
     append_rows(res2 / "eval_V0.csv", rows, COLS)

@@ -50,12 +50,14 @@ for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
                      else f"learning_curve/eval_{_v}_{_upd}upd_libero_object.csv")
         POINTS.append((UPDATES, _v, _upd, _file, C / f"lite_{run_name(_v, 2, _k)}"))
 # the family retrained on the demos today's code makes (docs/training.md, "The regen family"): cycle k's rows in
-# learning_curve/regen/ (left out of the tables until it becomes the shipped family)
+# learning_curve/regen/, the fifth cycle's in the family's evaluation plan file (`oawam eval-plan full --results
+# data/results/regen`), left out of the tables until it becomes the shipped family
 for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
     for _k in range(1, _LITE.stage2_cycles + 1):
         _upd = _LITE.steps[2] * _k
-        POINTS.append((REGEN, _v, _upd, R / f"learning_curve/regen/eval_{_v}_{_upd}upd_libero_object.csv",
-                       C / "regen" / f"lite_{run_name(_v, 2, _k)}"))
+        _file = R / (f"regen/eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
+                     else f"learning_curve/regen/eval_{_v}_{_upd}upd_libero_object.csv")
+        POINTS.append((REGEN, _v, _upd, _file, C / "regen" / f"lite_{run_name(_v, 2, _k)}"))
 for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",

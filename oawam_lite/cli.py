@@ -100,7 +100,8 @@ def _cmd_eval(a: argparse.Namespace) -> None:
         from .evaluate_liberoplus import evaluate_liberoplus
 
         other = [f for f, v in (("--video", a.video), ("--init-from demos", a.init_from != "fixed"),
-                                ("--replan", a.replan), ("--euler-steps", a.euler_steps), ("--mesh-grid", a.mesh_grid))
+                                ("--replan", a.replan), ("--euler-steps", a.euler_steps), ("--mesh-grid", a.mesh_grid),
+                                ("--noise-pct", a.noise_pct is not None))
                  if v]
         seeds = _ints(a.seeds) or [0]
         if other or len(seeds) != 1:
@@ -115,7 +116,7 @@ def _cmd_eval(a: argparse.Namespace) -> None:
              seeds=_ints(a.seeds) or [0], tasks=_ints(a.tasks), workers=a.workers,
              out_csv=Path(a.out or "data/results/eval.csv"),
              video=a.video, init_from=a.init_from, replan=a.replan,
-             euler_steps=a.euler_steps, mesh_grid_mm=a.mesh_grid)
+             euler_steps=a.euler_steps, mesh_grid_mm=a.mesh_grid, noise_pct=a.noise_pct)
 
 
 def _cmd_eval_plan(a: argparse.Namespace) -> None:
@@ -230,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mesh-grid", type=int, default=None,
                    help="render the visual meshes on a K mm grid (a render-cost study; default: the checkpoint's, 0 = "
                         "LIBERO's meshes); rows get axis 'mesh<K>'")
+    s.add_argument("--noise-pct", type=int, default=None,
+                   help="the action head's initial noise at K%% of the paper's N(0, I) scale (default 100; 0: "
+                        "deterministic, Euler from A^0 = 0); rows get axis 'noise<K>'")
     s.set_defaults(fn=_cmd_eval)
 
     s = sub.add_parser("eval-plan", help="run an evaluation plan of the shipped checkpoints (oawam_lite.evalplan; "

@@ -192,10 +192,12 @@ def save_video(frames: Sequence[np.ndarray], path: Path | str, fps: int = 20) ->
 _WORKER: dict = {}
 
 
-def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | None = None):
+def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | None = None,
+                noise_pct: int | None = None):
     """The worker's policy for `checkpoint` (loaded once per process); `replan` sets its query interval
-    (default: the checkpoint's chunk, the paper's "every 16 steps") and `euler_steps` its action head's Euler
-    steps (default: the checkpoint's), so every job sets both and none inherits the previous job's."""
+    (default: the checkpoint's chunk, the paper's "every 16 steps"), `euler_steps` its action head's Euler
+    steps (default: the checkpoint's) and `noise_pct` the scale of its initial noise (default 100: N(0, I)),
+    so every job sets all three and none inherits the previous job's."""
     if _WORKER.get("checkpoint") != checkpoint:
         import torch
 
@@ -210,6 +212,7 @@ def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | N
         raise ValueError(f"replan must be in 1..{policy.cfg.chunk} (the chunk length), got {replan}")
     policy.replan = k
     policy.euler_steps = int(euler_steps or policy.cfg.euler_steps)
+    policy.noise_scale = 1.0 if noise_pct is None else int(noise_pct) / 100.0
     return policy
 
 
@@ -231,7 +234,7 @@ def _run_job(job: dict) -> list[dict]:
     import torch
 
     torch.set_num_threads(1)
-    policy = _policy_for(job["checkpoint"], job.get("replan"), job.get("euler_steps"))
+    policy = _policy_for(job["checkpoint"], job.get("replan"), job.get("euler_steps"), job.get("noise_pct"))
     rows = []
     if job.get("liberoplus"):  # one of LIBERO-plus's own task files (evaluate_liberoplus.py): its env and init state
         from .sim import liberoplus
@@ -373,13 +376,13 @@ def _check_run(meta: dict, suite: str, episodes: int, tasks) -> list[int]:
 
 
 def _study_tag(name: str, tag: str, value: int | None, default: int, upper: int | None, valid: str, axis: str,
-               init_from: str) -> str:
+               init_from: str, lower: int = 1) -> str:
     """'<tag><value>' (the row axis of an inference-setting study) where `value` differs from the checkpoint's
-    `default`, else ''. Refuses a value outside 1..`upper` (None: no bound) and a study on a perturbed axis or
-    from the demos' init states."""
+    `default`, else ''. Refuses a value outside `lower`..`upper` (None: no bound) and a study on a perturbed axis
+    or from the demos' init states."""
     if value is None or int(value) == default:
         return ""
-    if not (int(value) >= 1 and (upper is None or int(value) <= upper)):
+    if not (int(value) >= lower and (upper is None or int(value) <= upper)):
         raise ValueError(f"{name} must be {valid}, got {value}")
     if axis != "none" or init_from != "fixed":
         raise ValueError(f"{name} other than the checkpoint's runs unperturbed episodes from LIBERO's fixed "
@@ -391,7 +394,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
              episodes: int = 10, seeds: Sequence[int] = (0,), tasks: Sequence[int] | None = None, workers: int = 1,
              out_csv: Path | str = Path("data/results/eval.csv"), video: Path | str | None = None,
              max_steps: int | None = None, init_from: str = "fixed", replan: int | None = None,
-             euler_steps: int | None = None, mesh_grid_mm: int | None = None):
+             euler_steps: int | None = None, mesh_grid_mm: int | None = None, noise_pct: int | None = None):
     """Closed-loop rollouts of `checkpoint` on `suite`; appends one row per episode to `out_csv`.
 
     For each task (default: the first `cfg.tasks_per_suite` tasks of the suite, those the preset trains on),
@@ -406,7 +409,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     rows with a `replan` other than the chunk carry axis `replan<k>`, again kept out of every table; likewise
     `euler_steps` (the action head's Euler steps, default `cfg.euler_steps` = 4): axis `euler<k>`; and
     `mesh_grid_mm` (render the visual meshes on a grid of k mm, `sim.env.simplify_visual_meshes`, default the
-    checkpoint's `mesh_grid_mm`, 0 = LIBERO's meshes): axis `mesh<k>`.
+    checkpoint's `mesh_grid_mm`, 0 = LIBERO's meshes): axis `mesh<k>`; and `noise_pct` (the action head's
+    initial noise A^0 ~ N(0, (k/100)^2 I) instead of the paper's N(0, I); 0: the Euler integration starts from
+    A^0 = 0 and the policy is deterministic): axis `noise<k>`.
     """
     if init_from not in ("fixed", "demos"):
         raise ValueError(f"init_from must be 'fixed' (LIBERO's init states) or 'demos', got '{init_from}'")
@@ -436,7 +441,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
                    axis, init_from),
         _study_tag("euler_steps", "euler", euler_steps, n_euler, None, "a positive int", axis, init_from),
         _study_tag("mesh_grid_mm", "mesh", mesh_grid_mm, int(recorded.get("mesh_grid_mm", 0)), None,
-                   "a positive int (mm)", axis, init_from)) if t]
+                   "a positive int (mm)", axis, init_from),
+        _study_tag("noise_pct", "noise", noise_pct, 100, 100, "in 0..100 (percent of the paper's N(0, I) scale)",
+                   axis, init_from, lower=0)) if t]
     if tags:
         row_axis = "_".join(tags)
     done = _done_episodes(out_csv, sha)
@@ -455,7 +462,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
                     jobs.append(dict(fn=_run_job, checkpoint=str(folder), checkpoint_name=name, suite=suite,
                                      task=t, axis=axis, level=lv, seed=s, episodes=part, n_init=n_init,
                                      max_steps=limit, video=None, weights_sha256=sha, starts=starts,
-                                     row_axis=row_axis, replan=replan, euler_steps=euler_steps,
+                                     row_axis=row_axis, replan=replan, euler_steps=euler_steps, noise_pct=noise_pct,
                                      mesh_grid_mm=mesh_grid_mm))
     n_all = len(tasks) * len(levels) * len(seeds) * episodes
     if n_todo < n_all:

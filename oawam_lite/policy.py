@@ -48,6 +48,7 @@ class OAWAMPolicy:
         if not 1 <= self.replan <= cfg.chunk:
             raise ValueError(f"replan must be in 1..cfg.chunk={cfg.chunk}, got {replan}")
         self.euler_steps = int(euler_steps or cfg.euler_steps)
+        self.noise_scale = 1.0  # the action head's A^0 ~ N(0, noise_scale^2 I); the paper's 1 (an inference study)
         self.variant = variant
         self.generator = torch.Generator().manual_seed(0)
         self._episode = False
@@ -186,7 +187,10 @@ class OAWAMPolicy:
         batch = self.build_batch()
         with torch.no_grad():
             out = self.model.encode(batch)
-            chunk = self.model.action_head.sample(out["cond"], self.euler_steps, self.generator)  # (1, H, 7)
+            head = self.model.action_head
+            a0 = self.noise_scale * torch.randn(1, head.horizon, head.action_dim, generator=self.generator,
+                                                dtype=out["cond"].dtype)
+            chunk = head.sample(out["cond"], self.euler_steps, noise=a0)  # (1, H, 7)
         rec = {"t": self.t, "batch": batch, "role_target": [int(x) for x in self.perception.role_target]}
         if "alpha" in out:
             rec["alpha"] = out["alpha"][0].numpy()  # (R, S)

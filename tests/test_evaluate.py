@@ -120,6 +120,13 @@ def test_one_rollout_end_to_end_writes_csv_row_and_repeats(debug_checkpoint, tmp
     with pytest.raises(ValueError, match="unperturbed episodes"):
         evaluate(debug_checkpoint, "libero_object", episodes=1, tasks=[0], out_csv=out, euler_steps=n,
                  init_from="demos")
+    # and another scale of the action head's initial noise (0: deterministic), 100 being the paper's
+    evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out, max_steps=12,
+             noise_pct=0)
+    assert sorted(pd.read_csv(out)["axis"]) == sorted(["none", f"replan{k}", f"euler{n}", "noise0"])
+    for bad in (-1, 101):
+        with pytest.raises(ValueError, match="noise_pct must be in 0..100"):
+            evaluate(debug_checkpoint, "libero_object", episodes=1, tasks=[0], out_csv=out, noise_pct=bad)
 
 
 @pytest.mark.sim

@@ -45,6 +45,16 @@ def test_policy_history_replan_addresses_and_determinism():
     np.testing.assert_array_equal(acts, again)
     with pytest.raises(ValueError, match="replan"):
         OAWAMPolicy(pol.model, cfg, stats, per, replan=cfg.chunk + 1)
+    # the initial noise of the action head: its seed moves the chunk; at scale 0 (A^0 = 0) nothing does
+    chunks = {}
+    for scale in (1.0, 0.0):
+        pol.noise_scale = scale
+        for seed in (3, 4):
+            pol.reset(ep["obs"][0], "libero_object", 0, seed=seed)
+            chunks[scale, seed] = pol.query()
+    assert not np.allclose(chunks[1.0, 3], chunks[1.0, 4])
+    np.testing.assert_array_equal(chunks[0.0, 3], chunks[0.0, 4])
+    assert not np.allclose(chunks[0.0, 3], chunks[1.0, 3])
 
 
 

@@ -48,16 +48,66 @@ def test_expert_lifts_the_bowl_out_of_the_drawer_and_places_it():
 
 @pytest.mark.sim
 def test_unsupported_goal_fails_at_once_with_its_name():
-    """libero_10 3 ends with (Close bottom drawer): no primitive, so the episode fails at step 0 naming the
-    predicate, instead of running the rest of the plan and reporting a timeout."""
+    """A goal predicate with no primitive (here (TurnOff ...), which no LIBERO-suite task asks for) fails the episode
+    at step 0 naming the predicate, instead of running the rest of the plan and reporting a timeout."""
     from oawam_lite.sim.env import LiberoEnv
-    from oawam_lite.sim.expert import run_episode
+    from oawam_lite.sim.expert import ScriptedExpert
 
     env = LiberoEnv("libero_10", 3, get_config("debug"), cameras=False)
     try:
+        env.reset(seed=10_000)
+        goal = env.raw.parsed_problem["goal_state"]
+        env.raw.parsed_problem["goal_state"] = [["turnoff", "white_cabinet_1"], *goal]
+        try:
+            ex = ScriptedExpert(env)
+        finally:
+            env.raw.parsed_problem["goal_state"] = goal
+        assert not ex.supported() and ex.act() is None
+        assert ex.failed_reason == "unsupported goal ('turnoff', 'white_cabinet_1')"
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_bowl_goes_into_the_bottom_drawer_and_the_drawer_is_pushed_shut():
+    """libero_10 3 (In bowl bottom_drawer) (Close bottom_drawer): Close is a primitive, planned after what goes in.
+    The open bottom drawer shows 9.5 cm under the middle one, less than the bowl: it is widened from inside first
+    (a bowl lowered over the gap lands tilted on the front wall and jams the drawer), then pushed shut."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import ScriptedExpert, run_episode
+
+    env = LiberoEnv("libero_10", 3, get_config("debug"), cameras=False)
+    try:
+        env.reset(seed=10_000)
+        ex = ScriptedExpert(env)
+        assert ex.supported() and [s[0] for s in ex.plan] == ["open_drawer", "pick_place", "close"]
         r = run_episode(env, seed=10_000)
-        assert not r["success"] and r["steps"] == 0
-        assert r["reason"] == "unsupported goal ('close', 'white_cabinet_1_bottom_region')"
+        assert r["success"], r["reason"]
+        assert r["steps"] < 450
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+def test_close_door_pushes_the_microwave_door_shut():
+    """libero_10 9 starts with the microwave door open at -1.3 rad: close_door follows the door round its hinge
+    until LIBERO's (Close microwave_1) holds."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import ScriptedExpert
+
+    env = LiberoEnv("libero_10", 9, get_config("debug"), cameras=False)
+    try:
+        env.reset(seed=10_000)
+        for _ in range(15):
+            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        ex = ScriptedExpert(env)
+        assert not ex._closed("microwave_1")
+        n = 0
+        for a in ex.close_door("microwave_1"):
+            env.step(a)
+            n += 1
+        assert not ex.failed_reason, ex.failed_reason
+        assert ex._closed("microwave_1") and n < 200, n
     finally:
         env.close()
 

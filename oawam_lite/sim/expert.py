@@ -412,7 +412,7 @@ class ScriptedExpert:
 
     # ------------------------------------------------------------ plans
     def _make_plan(self) -> list[tuple]:
-        plan = []
+        plan, closes = [], []
         for g in self.goal:
             pred = g[0].lower()
             if pred == "open" and len(g) == 2 and self._drawer(g[1]) is not None:
@@ -423,9 +423,11 @@ class ScriptedExpert:
                 plan.append(("pick_place", g[1], g[2], pred))
             elif pred == "turnon" and len(g) == 2 and self._knob(g[1]) is not None:
                 plan.append(("turn_on", g[1]))
+            elif pred == "close" and len(g) == 2 and (self._drawer(g[1]) is not None or self._door(g[1]) is not None):
+                closes.append(("close", g[1]))
             else:
                 plan.append(("unsupported", *g))
-        return plan
+        return plan + closes  # close last: the goal may list it first (libero_10 3) but something goes inside first
 
     def _drawer(self, site: str):
         """(slide joint id, opening direction (3,), open qpos threshold) of the drawer holding `site`, or None."""
@@ -445,6 +447,69 @@ class ScriptedExpert:
         sign = -1.0 if max(opens) <= 0 else 1.0  # LIBERO's cabinets open towards negative qpos
         return int(j), sign * axis, float(max(opens) if sign < 0 else min(opens))
 
+    def _widen_drawer(self, site: str) -> Iterator[np.ndarray]:
+        """Pull an open drawer further out, up to its stop, when the part of it open from above (`_drawer_opening`) is
+        narrower along the slide than the widest object the plan puts in it (plus 1.2 cm): the closed fingers, hand
+        down, lowered into that part 1.5 cm behind the drawer's front wall, pull the wall from inside. (libero_10 3:
+        the bottom drawer starts open at -0.14 under the middle one, a 9.5 cm gap for a 10.7 cm bowl; its low handle
+        is out of reach of the horizontal hand `open_drawer` grips with.)"""
+        m, d, env = self.env.sim.model._model, self.env.sim.data._data, self.env
+        j, opendir, thresh = self._drawer(site)
+        into = [step[1] for step in self.plan if step[0] == "pick_place" and step[2] == site]
+        need = max([xy_frame(object_points(env, o))[2].max() + 0.012 for o in into] or [0.0])
+        centre, width = self._drawer_opening(site)
+        limit = m.jnt_range[j][0] if thresh < 0 else m.jnt_range[j][1]
+        room = abs(limit - d.qpos[m.jnt_qposadr[j]]) - 0.002
+        if width >= need or room < 0.005:
+            return
+        self.phase = f"widen {site}"
+        u = opendir[:2] / max(np.linalg.norm(opendir[:2]), 1e-9)
+        c, half = site_box(env, site, self.p.site_sizes)
+        wall = np.concatenate([_geom_points(m, d, g) for g in collision_geoms(m, {m.jnt_bodyid[j]})])
+        front = centre + u * (width / 2 - 0.015)  # 1.5 cm inside the front wall
+        z = max(c[2] - half[2] + 0.02, wall[:, 2].max() - 0.026)  # the hand's body above the wall's top
+        yaw = float(np.arctan2(u[1], u[0])) + np.pi / 2  # finger axis along the wall
+        yield from self.travel(np.r_[front, z + 0.08], yaw, CLOSE)
+        yield from self.move(np.r_[front, z], yaw, CLOSE, vmax=0.4, max_steps=30)
+        pull = min(need - width + 0.005, room)
+        start = self.ee()
+        for k in range(1, 40):
+            yield self._action(start + np.r_[u * min(0.005 * k, pull + 0.01), 0.0], yaw, CLOSE, 0.4)
+            if self._drawer_opening(site)[1] >= need or abs(d.qpos[m.jnt_qposadr[j]] - limit) < 0.002:
+                break
+        yield from self.move(self.ee() + np.r_[0, 0, 0.08], yaw, CLOSE, max_steps=20)
+
+    def _drawer_opening(self, site: str) -> tuple[np.ndarray, float]:
+        """(xy centre, length along the opening direction) of the part of drawer region `site` that is open from above:
+        the region's box less what lies over it (the drawer or cabinet top above, within 15 cm of the region's floor),
+        the drawer's own body, the robot and the objects left out. A bottom drawer under a closed middle one
+        (libero_10 3) shows 9.5 cm of its 15 cm at LIBERO's open position: a bowl lowered over the region's centre
+        lands on the middle drawer's front, tilted, and jams the drawer when it is pushed shut."""
+        env, m, d = self.env, self.env.sim.model._model, self.env.sim.data._data
+        j, opendir, _ = self._drawer(site)
+        c, half = site_box(env, site, self.p.site_sizes)
+        u = opendir[:2] / max(np.linalg.norm(opendir[:2]), 1e-9)
+        v = np.array([-u[1], u[0]])
+        corners = c[:2] + np.array([[sx * half[0], sy * half[1]] for sx in (-1, 1) for sy in (-1, 1)])
+        r_lo, r_hi = (corners @ u).min(), (corners @ u).max()
+        w_lo, w_hi = (corners @ v).min() + 0.01, (corners @ v).max() - 0.01
+        floor = c[2] - half[2]
+        skip = self.robot_bodies() | set(body_subtree(m, m.jnt_bodyid[j]))
+        skip |= set().union(*[object_bodies(env, o) for o in env.raw.objects_dict])
+        lo = r_lo
+        for g in collision_geoms(m, exclude=skip):
+            pts = _geom_points(m, d, g)
+            pts = pts[(pts[:, 2] > floor + 0.005) & (pts[:, 2] < floor + 0.15)]
+            if not len(pts):
+                continue
+            pu, pv = pts[:, :2] @ u, pts[:, :2] @ v
+            if pv.max() < w_lo or pv.min() > w_hi or pu.min() > r_hi or pu.max() < r_lo:
+                continue
+            lo = max(lo, float(pu.max()))
+        lo = min(lo, r_hi)
+        centre = c[:2] + u * ((lo + r_hi) / 2 - float(c[:2] @ u))
+        return centre, float(r_hi - lo)
+
     def _is_open(self, j: int, thresh: float, margin: float = 0.0) -> bool:
         q = self.env.sim.data.qpos[self.env.sim.model._model.jnt_qposadr[j]]
         return bool(q < thresh - margin) if thresh < 0 else bool(q > thresh + margin)
@@ -454,6 +519,7 @@ class ScriptedExpert:
         m, d = self.env.sim.model._model, self.env.sim.data._data
         j, opendir, thresh = self._drawer(site)
         if self._is_open(j, thresh):
+            yield from self._widen_drawer(site)
             return
         later = [step[1] for step in self.plan[self.plan.index(("open_drawer", site)) + 1:] if step[0] == "pick_place"]
         pushed = self._in_sweep(j, opendir, thresh, later)
@@ -592,6 +658,146 @@ class ScriptedExpert:
             if d.qpos[qa] * turn > abs(thresh):
                 return
 
+    # ------------------------------------------------------------ closing drawers and doors
+    def _door(self, name: str):
+        """(hinge joint id, closing sign (+1: closing raises qpos)) of fixture `name`'s door: an articulated object
+        with LIBERO close ranges (and no turn-on ranges: a stove's knob is a vertical hinge too) on a vertical
+        hinge, or None (microwave_1: a door on the hinge `microjoint`, open at -1.3 rad, closed above -0.005)."""
+        raw = self.env.raw
+        obj = raw.fixtures_dict.get(name) or raw.objects_dict.get(name)
+        arts = getattr(obj, "object_properties", {}).get("articulation", {}) if obj is not None else {}
+        if "default_close_ranges" not in arts or "default_turnon_ranges" in arts:
+            return None
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        for b in body_subtree(m, m.body(obj.root_body).id):
+            for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+                axis = d.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
+                if m.jnt_type[j] == 3 and abs(axis[2]) > 0.9:
+                    closed = float(np.mean(arts["default_close_ranges"]))
+                    opened = float(np.mean(arts.get("default_open_ranges", [m.jnt_range[j].mean()])))
+                    return int(j), 1.0 if closed > opened else -1.0
+        return None
+
+    def _closed(self, name: str) -> bool:
+        """LIBERO's own (Close name) check."""
+        return bool(self.env.raw._eval_predicate(("close", name)))
+
+    def _pushing_hand(self, push: np.ndarray, tilt: float) -> np.ndarray:
+        """Hand rotation for pushing along `push` (unit, horizontal) with the closed fingertips: pointing down, tilted
+        `tilt` rad towards `push`, the finger axis horizontal across it. Tilted 35 deg the fingertips lead and the
+        hand's body trails above and behind them (upright, the body's 3.2 cm half width is 1.9 cm ahead of the
+        fingers'), so a drawer front can be pushed flush with the front above it. Of the two such rotations (finger
+        axis either way), the one nearer the hand's current rotation."""
+        h = np.r_[push[:2], 0.0] / max(np.linalg.norm(push[:2]), 1e-9)
+        z = np.array([0.0, 0.0, -np.cos(tilt)]) + h * np.sin(tilt)
+        y = np.cross(np.array([0.0, 0.0, 1.0]), h)
+        cur = self.env.sim.data.xmat[self._hand].reshape(3, 3)
+        best = None
+        for sgn in (1.0, -1.0):
+            r = np.stack([np.cross(sgn * y, z), sgn * y, z], axis=1)
+            score = np.trace(r @ cur.T)
+            if best is None or score > best[0]:
+                best = (score, r)
+        return best[1]
+
+    def close_drawer(self, site: str, max_steps: int = 80) -> Iterator[np.ndarray]:
+        """Push the drawer holding `site` shut along its slide: the closed fingertips (hand down, tilted towards the
+        push: `_pushing_hand`) against the middle of the drawer's front-most part (its handle) 2 cm below that
+        part's top, then a goal sliding 1 cm per step towards the closed position until LIBERO's (Close) holds."""
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        if self._closed(site):
+            return
+        j, opendir, _thresh = self._drawer(site)
+        self.phase = f"close {site}"
+        shut = -opendir / np.linalg.norm(opendir)
+        b = m.jnt_bodyid[j]
+        geoms = collision_geoms(m, {b})
+        front = max(geoms, key=lambda g: float(np.dot(d.geom_xpos[g], opendir)))
+        fp = _geom_points(m, d, front)
+        c = fp.mean(0)
+        c[2] = max(fp[:, 2].min() + 0.01, fp[:, 2].max() - 0.02)
+        tilt = np.radians(35.0)
+        lead = 0.013 * np.cos(tilt) + 0.009 * np.sin(tilt)  # the fingertips' leading face ahead of the grip site
+        contact = c - shut * (float(np.max((fp - c) @ -shut)) + lead + 0.004)  # fingertips just off the front face
+        r_des = self._pushing_hand(shut, tilt)
+        out = contact - shut * 0.08
+        ee = self.ee()
+        yield from self.move(np.r_[ee[:2], max(ee[2], c[2] + 0.10)], None, CLOSE, max_steps=20)
+        yield from self.move(np.r_[out[:2], max(self.ee()[2], c[2] + 0.06)], r_des, CLOSE, max_steps=60)
+        yield from self.move(out, r_des, CLOSE, max_steps=40)
+        yield from self.move(contact, r_des, CLOSE, vmax=0.4, max_steps=30)
+        q0 = d.qpos[m.jnt_qposadr[j]]
+        start = self.ee()
+        for k in range(1, max_steps):
+            yield self._action(start + shut * min(0.01 * k, abs(q0) + 0.03), r_des, CLOSE, 0.6)
+            if self._closed(site):
+                break
+        for _ in range(3):  # hold it there a moment: a drawer released at the limit can spring back a little
+            yield self._action(self.ee(), r_des, CLOSE, 0.3)
+        yield from self.move(self.ee() - shut * 0.08, r_des, CLOSE, max_steps=20)
+        yield from self.move(self.ee() + np.r_[0, 0, 0.08], None, OPEN, max_steps=20)
+        if not self._closed(site):
+            self.failed_reason = f"could not close {site} (qpos {d.qpos[m.jnt_qposadr[j]]:.3f})"
+
+    def close_door(self, name: str, max_steps: int = 160) -> Iterator[np.ndarray]:
+        """Push `name`'s door shut about its hinge with the closed fingers, hand pointing down.
+
+        Closed loop: each step the contact is the door's point 70% of its length from the hinge, on the face the
+        closing rotation moves away from (the door's points rotate as the door turns); the grip site aims 2.5 cm
+        past that face along the closing tangent, at the door's mid height, so the hand follows the arc as the door
+        turns. A hand that loses the door (5 cm along it off the contact, or 4 cm past its face) goes back round to the approach point.
+        Ends when LIBERO's (Close) holds."""
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        if self._closed(name):
+            return
+        j, sign = self._door(name)
+        self.phase = f"close {name}"
+        b = m.jnt_bodyid[j]
+        geoms = collision_geoms(m, {b}) or [g for g in range(m.ngeom) if m.geom_bodyid[g] == b]
+        axis = d.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
+        axis = axis / np.linalg.norm(axis)
+
+        def frame():
+            pts = np.concatenate([_geom_points(m, d, g) for g in geoms])
+            h = np.array(d.xanchor[j])
+            rel = pts[:, :2] - h[:2]
+            far = rel[np.argmax(np.linalg.norm(rel, axis=1))]
+            length = float(np.linalg.norm(far))
+            u = far / max(length, 1e-9)  # hinge -> the door's far edge
+            t = sign * np.sign(axis[2]) * np.array([-u[1], u[0]])  # the far edge's direction of travel when closing
+            back = float(np.min(rel @ t))  # the face the closing rotation moves away from
+            z = float((pts[:, 2].min() + pts[:, 2].max()) / 2)
+            return h, u, t, length, back, z
+
+        h, u, t, length, back, z = frame()
+        face = h[:2] + u * 0.7 * length + t * back  # on the door's trailing face
+        approach = np.r_[face - t * 0.06, z]
+        yaw = float(np.arctan2(u[1], u[0]))  # finger axis along the door
+        ee = self.ee()
+        yield from self.move(np.r_[ee[:2], max(ee[2], z + 0.15)], None, CLOSE, max_steps=30)
+        yield from self.travel(approach, yaw, CLOSE)
+        resets = 0
+        for _ in range(max_steps):
+            if self._closed(name):
+                break
+            h, u, t, length, back, z = frame()
+            face = h[:2] + u * 0.7 * length + t * back
+            rel = self.ee()[:2] - face
+            if abs(np.dot(rel, u)) > 0.05 or np.dot(rel, t) > 0.04:  # slipped off or past the door: go round again
+                resets += 1
+                if resets > 2:
+                    break
+                yield from self.move(np.r_[self.ee()[:2] - t * 0.04, z + 0.15], None, CLOSE, max_steps=20)
+                yield from self.travel(np.r_[face - t * 0.06, z], float(np.arctan2(u[1], u[0])), CLOSE)
+                continue
+            yield self._action(np.r_[face + t * 0.025, z], float(np.arctan2(u[1], u[0])), CLOSE, 0.5)
+        for _ in range(3):
+            yield self._action(self.ee(), None, CLOSE, 0.3)
+        yield from self.move(np.r_[self.ee()[:2] - t * 0.06, self.ee()[2]], None, CLOSE, max_steps=20)
+        yield from self.move(self.ee() + np.r_[0, 0, 0.1], None, OPEN, max_steps=20)
+        if not self._closed(name):
+            self.failed_reason = f"could not close {name} (qpos {d.qpos[m.jnt_qposadr[j]]:.3f})"
+
     # ------------------------------------------------------------ pushing
     def pushable(self, obj: str, target: str, pred: str) -> bool:
         """Push rather than carry: `obj` is flat (under 3 cm tall) and wider than the hand every way, and the goal
@@ -696,6 +902,10 @@ class ScriptedExpert:
                 yield from self.open_drawer(step[1])
             elif step[0] == "turn_on":
                 yield from self.turn_on(step[1])
+            elif step[0] == "close" and self._drawer(step[1]) is not None:
+                yield from self.close_drawer(step[1])
+            elif step[0] == "close":
+                yield from self.close_door(step[1])
             else:
                 self.failed_reason = f"unsupported goal {step[1:]}"
                 return
@@ -713,7 +923,10 @@ class ScriptedExpert:
             owner = target.split("_")[0]
             surround = [o for o in list(env.raw.objects_dict) + list(env.raw.fixtures_dict) if target.startswith(o)]
             rim = max([object_points(env, o)[:, 2].max() for o in surround] or [floor]) if owner else floor
-            return c[:2], floor + below + p.release_clearance, max(rim, floor) + below + 0.04
+            xy = c[:2]
+            if pred == "in" and self._drawer(target) is not None:
+                xy = self._drawer_opening(target)[0]  # over the part open from above, not under the drawer above
+            return xy, floor + below + p.release_clearance, max(rim, floor) + below + 0.04
         pts = object_points(env, target)
         centre, _, _ = xy_frame(pts)
         top = pts[:, 2].max()

@@ -90,6 +90,24 @@ def _geom_points(m, d, g: int) -> np.ndarray:
     return pos + local @ mat.T
 
 
+def _solid_points(env, name: str, step: float = 0.006) -> np.ndarray:
+    """World points filling `name`'s collision geoms: box geoms as a grid of `step` (at most 12 a side), others as
+    `_geom_points`."""
+    import mujoco
+
+    m, d = env.sim.model._model, env.sim.data._data
+    out = []
+    for g in collision_geoms(m, object_bodies(env, name)):
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
+            size = m.geom_size[g]
+            n = np.clip(np.ceil(2 * size / step).astype(int) + 1, 2, 12)
+            grid = np.stack(np.meshgrid(*[np.linspace(-size[i], size[i], n[i]) for i in range(3)], indexing="ij"), -1)
+            out.append(d.geom_xpos[g] + grid.reshape(-1, 3) @ d.geom_xmat[g].reshape(3, 3).T)
+        else:
+            out.append(_geom_points(m, d, g))
+    return np.concatenate(out) if out else object_points(env, name)
+
+
 def body_subtree(m, root: int) -> list[int]:
     """Body ids of `root` and all its descendants."""
     out = []
@@ -385,9 +403,58 @@ class ScriptedExpert:
             score = min(clear, 0.06) - 0.01 * k - 0.2 * width
             if score > best_score:
                 best, best_score = yaw, score
+        if best is None and not self._hollow(pts, centre):  # too wide every way and solid (a moka pot): a narrow part
+            narrow = self._narrow_grasp(name, pts, gz, centre, near, fixtures)
+            if narrow is not None:
+                return narrow
         if best is None:  # too wide every way (bowls, plates): pinch the rim
             return self._rim_grasp(pts, centre, near, fixtures)
         return np.array([centre[0], centre[1], gz]), float(best), pts
+
+    @staticmethod
+    def _hollow(pts: np.ndarray, centre: np.ndarray) -> bool:
+        """Whether the object is open at the top (a bowl, a plate): its points within 2 cm of its footprint's centre
+        stay 1 cm or more below its top."""
+        inner = pts[np.linalg.norm(pts[:, :2] - centre, axis=1) < 0.02]
+        return len(inner) == 0 or bool(inner[:, 2].max() < pts[:, 2].max() - 0.01)
+
+    def _narrow_grasp(self, name: str, pts: np.ndarray, gz: float, centre: np.ndarray, near: np.ndarray,
+                      fixtures: Obstacles):
+        """A pinch across a narrow part of a solid object too wide to grip whole (a moka pot's handle): finger axis u
+        (12 yaws) through a line offset from the centre (1 cm steps); the object's points in the fingers' slab (1 cm
+        either side of the line, from 1 cm below to 3 cm above the grip height) must span under the hand's opening
+        less 1.5 cm. Of those, the one nearest the centre whose fingers and open hand clear the rest; None if none."""
+        solid = _solid_points(self.env, name)  # boxes filled: their corners miss a slab through their middle
+        band = solid[(solid[:, 2] > gz - 0.01) & (solid[:, 2] < gz + 0.03)]
+        if not len(band):
+            return None
+        best, best_score = None, -np.inf
+        for ang in np.linspace(0, np.pi, 12, endpoint=False):
+            u, w = np.array([np.cos(ang), np.sin(ang)]), np.array([-np.sin(ang), np.cos(ang)])
+            pw, pu = (band[:, :2] - centre) @ w, (band[:, :2] - centre) @ u
+            for off in np.arange(-0.1, 0.1001, 0.01):
+                sel = np.abs(pw - off) < 0.01
+                if sel.sum() < 2:
+                    continue
+                lo, hi = pu[sel].min(), pu[sel].max()
+                if hi - lo > MAX_OPENING - 0.015:
+                    continue
+                # the fingers' paths down must miss the object's other parts beside the slab
+                g = centre + w * off + u * (lo + hi) / 2
+                fingers = g + np.outer([lo - (lo + hi) / 2 - 0.012, hi - (lo + hi) / 2 + 0.012], u)
+                rest = solid[(solid[:, 2] > gz - 0.01)]
+                hit = np.min(np.linalg.norm(rest[:, None, :2] - fingers[None], axis=-1))
+                if hit < 0.008:
+                    continue
+                clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
+                clear = min(clear, fixtures.clearance(self.hand_points(np.r_[g, gz], ang)))
+                score = min(clear, 0.05) - 0.3 * abs(off)
+                if clear > 0.005 and score > best_score:
+                    best, best_score = (g, ang), score
+        if best is None:
+            return None
+        g, ang = best
+        return np.array([g[0], g[1], gz]), float(ang), pts
 
     def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray, fixtures: Obstacles):
         """Grip site on the rim wall, fingers radial (either side of the wall), wall nearest the robot first."""
@@ -911,8 +978,30 @@ class ScriptedExpert:
                 return
         yield from self.wait(10, OPEN)
 
-    def _target_place(self, target: str, pred: str, held_pts: np.ndarray, grip_z: float):
-        """(xy (2,), release z of the grip site, clearance z) for putting the held object in/on `target`."""
+    def _slot(self, target: str, pred: str, obj: str | None, half: np.ndarray) -> np.ndarray:
+        """Offset (2,) from region `target`'s centre for `obj` when the plan puts several objects on that one region
+        (libero_10 8: both moka pots on the stove's 15 x 15 cm cook region, where LIBERO checks each one's position):
+        side by side along the world axis where their footprints overlap least, each slot's centre at most 1 cm
+        inside the region's edge. Zero for a region with one object, or for "in" (a basket takes them on top of
+        each other)."""
+        same = [st[1] for st in self.plan if st[0] == "pick_place" and st[2] == target and st[3] == pred]
+        if pred != "on" or obj not in same or len(same) < 2:
+            return np.zeros(2)
+        ext = np.array([np.ptp(object_points(self.env, o)[:, :2], axis=0) for o in same])  # (k, 2) world x, y
+        best = None
+        for a in (0, 1):
+            centres = np.cumsum(ext[:, a] + 0.01) - (ext[:, a] + 0.01) / 2
+            centres = centres - (centres[0] + centres[-1]) / 2
+            room = max(half[a] - 0.01, 0.0)
+            squeeze = max(0.0, float(np.abs(centres).max()) - room)
+            if best is None or squeeze < best[0]:
+                best = (squeeze, a, np.clip(centres, -room, room))
+        off = np.zeros(2)
+        off[best[1]] = best[2][same.index(obj)]
+        return off
+
+    def _target_place(self, target: str, pred: str, held_pts: np.ndarray, grip_z: float, obj: str | None = None):
+        """(xy (2,), release z of the grip site, clearance z) for putting the held object (`obj`) in/on `target`."""
         env, p = self.env, self.p
         below = grip_z - held_pts[:, 2].min()  # grip site height above the held object's bottom
         m = env.sim.model._model
@@ -923,7 +1012,7 @@ class ScriptedExpert:
             owner = target.split("_")[0]
             surround = [o for o in list(env.raw.objects_dict) + list(env.raw.fixtures_dict) if target.startswith(o)]
             rim = max([object_points(env, o)[:, 2].max() for o in surround] or [floor]) if owner else floor
-            xy = c[:2]
+            xy = c[:2] + self._slot(target, pred, obj, half)
             if pred == "in" and self._drawer(target) is not None:
                 xy = self._drawer_opening(target)[0]  # over the part open from above, not under the drawer above
             return xy, floor + below + p.release_clearance, max(rim, floor) + below + 0.04
@@ -974,7 +1063,7 @@ class ScriptedExpert:
             yield from self.travel(hover, yaw, OPEN)
             yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
             yield from self.grip(CLOSE)
-            xy, release_z, clear_z = self._target_place(target, pred, pts, g[2])
+            xy, release_z, clear_z = self._target_place(target, pred, pts, g[2], obj)
             lift = np.r_[g[:2], max(clear_z, g[2] + 0.08)]
             yield from self.move(lift, yaw, CLOSE, vmax=p.v_carry, max_steps=40)
             if object_points(self.env, obj)[:, 2].min() > z0 + 0.03:
@@ -986,7 +1075,7 @@ class ScriptedExpert:
             return
         held = object_points(self.env, obj)
         offset = self._grip_offset(obj)
-        xy, release_z, clear_z = self._target_place(target, pred, held, self.ee()[2])
+        xy, release_z, clear_z = self._target_place(target, pred, held, self.ee()[2], obj)
         xy = xy + (self.ee()[:2] - xy_frame(held)[0])  # keep the grip's offset from the object's centre
         self.phase = f"carry {obj}"
         yield from self.travel(np.r_[xy, clear_z], yaw, CLOSE, held=obj)
@@ -995,8 +1084,29 @@ class ScriptedExpert:
             return
         self.phase = f"place {obj}"
         yield from self.move(np.r_[xy, release_z], yaw, CLOSE, vmax=0.4, max_steps=40)
-        yield from self.grip(OPEN)
-        yield from self.move(np.r_[xy, clear_z + 0.05], yaw, OPEN, max_steps=20)
+        # opened wide, a finger would push a neighbour (and wedge the held object): libero_10 8, the second moka pot
+        # beside the first. Only for "on": an "in" release (a basket) is left as the libero_object demos were made
+        if pred == "on" and self._neighbour_beside_fingers(obj):
+            yield from self.grip(OPEN, steps=3)  # robosuite moves the fingers 1/8 of their range per step: ~3 cm apart
+            yield from self.move(np.r_[xy, clear_z + 0.05], yaw, 0.0, max_steps=20)  # 0: the fingers stay where they are
+        else:
+            yield from self.grip(OPEN)
+            yield from self.move(np.r_[xy, clear_z + 0.05], yaw, OPEN, max_steps=20)
+
+    def _neighbour_beside_fingers(self, obj: str) -> bool:
+        """Whether another object lies where the fingers would go opening wide at the grip site: within 2 cm of the
+        finger axis's line, 1.5-6 cm from the grip site along it, from 3 cm below the grip site to 5 cm above."""
+        ee, a = self.ee(), self.finger_axis_angle()
+        u, w = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+        for o in self.env.raw.objects_dict:
+            if o == obj:
+                continue
+            q = object_points(self.env, o)
+            q = q[(q[:, 2] > ee[2] - 0.03) & (q[:, 2] < ee[2] + 0.05)]
+            pu, pw = np.abs((q[:, :2] - ee[:2]) @ u), np.abs((q[:, :2] - ee[:2]) @ w)
+            if np.any((pw < 0.02) & (pu > 0.015) & (pu < 0.06)):
+                return True
+        return False
 
     # ------------------------------------------------------------ public
     def act(self) -> np.ndarray | None:

@@ -232,8 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render the visual meshes on a K mm grid (a render-cost study; default: the checkpoint's, 0 = "
                         "LIBERO's meshes); rows get axis 'mesh<K>'")
     s.add_argument("--noise-pct", type=int, default=None,
-                   help="the action head's initial noise at K%% of the paper's N(0, I) scale (default 100; 0: "
-                        "deterministic, Euler from A^0 = 0); rows get axis 'noise<K>'")
+                   help="the action head's initial noise at K%% of the paper's N(0, I) scale (default: the checkpoint's "
+                        "flow_noise; 0: deterministic, Euler from A^0 = 0); rows get axis 'noise<K>'")
     s.set_defaults(fn=_cmd_eval)
 
     s = sub.add_parser("eval-plan", help="run an evaluation plan of the shipped checkpoints (oawam_lite.evalplan; "

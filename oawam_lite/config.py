@@ -84,6 +84,7 @@ class Config:
     flow_blocks: int = 8  # residual blocks (paper 8)
     tau_dim: int = 128  # sinusoidal tau embedding (paper 128)
     euler_steps: int = 4  # forward-Euler steps at inference (paper 4)
+    flow_noise: float = 1.0  # inference: Euler from A^0 ~ N(0, flow_noise^2 I) (paper 1); 0 = from A^0 = 0, deterministic
     flow_draws: int = 1  # (tau, eps) draws per sample in L_act on one trunk forward (paper: 1)
     role_attention: bool = True  # optional R role queries over slot positions
     n_roles: int = 4  # R (target, reference, tool, distractor)
@@ -203,6 +204,8 @@ def _validate(c: Config) -> None:
     _check(c.mask_backend in ("sim", "sam3"), "mask_backend", f"must be 'sim' or 'sam3', got {c.mask_backend!r}")
     _check(c.pose_source in ("sim", "camera"), "pose_source", f"must be 'sim' or 'camera', got {c.pose_source!r}")
     _check(c.slot_source in ("sim", "visible"), "slot_source", f"must be 'sim' or 'visible', got {c.slot_source!r}")
+    _check(isinstance(c.flow_noise, (int, float)) and not isinstance(c.flow_noise, bool) and 0 <= c.flow_noise <= 1,
+           "flow_noise", f"must be a number in [0, 1] (the scale of A^0 ~ N(0, I)), got {c.flow_noise!r}")
     _check(isinstance(c.mesh_grid_mm, (int, float)) and not isinstance(c.mesh_grid_mm, bool) and c.mesh_grid_mm >= 0,
            "mesh_grid_mm", f"must be a number >= 0 (0 = LIBERO's meshes), got {c.mesh_grid_mm!r}")
     _check(isinstance(c.train_demos, int) and c.train_demos >= 0, "train_demos",
@@ -246,9 +249,12 @@ PRESETS: dict[str, Config] = {
     # loop (docs/training.md "The past-action tokens: a copycat shortcut"): the same chain trained without them
     # solved 59/100 of libero_object init 0-9 after two cycles against 30/100 with them (exact McNemar p = 4e-5), and
     # 384/500 of the LIBERO protocol after five against 284/500 (p = 2e-13).
+    # A stated departure of inference from App. D (Eq. euler-app): the lite action head integrates from A^0 = 0
+    # instead of A^0 ~ N(0, I) (flow_noise=0, a deterministic policy; docs/training.md "A deterministic sampler"):
+    # the same weights (lite_V0_stage2_x5) solved 441/500 of the LIBERO protocol against 384/500 (p = 5e-8).
     "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
                    stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=5,
-                   past_action_tokens=False),
+                   past_action_tokens=False, flow_noise=0.0),
     "paper": Config(
         name="paper", hidden=4096, n_layers=32, n_heads=32, ffn=11008, vocab_size=65536,
         max_positions=4096, addr_dim=32, n_max=16, feat_dim=1024, feat_proj_dim=256, label_dim=256,
@@ -299,7 +305,7 @@ TRAINING_FIELDS: frozenset[str] = frozenset({
 # does not silently run or chain onto a checkpoint trained without it.
 BEFORE_FIELD_EXISTED: dict[str, object] = {
     "past_action_tokens": True, "frame_time": "episode", "train_demos": 0,
-    "pose_source": "sim", "slot_source": "sim", "roles_from": "bddl", "mesh_grid_mm": 0.0,
+    "pose_source": "sim", "slot_source": "sim", "roles_from": "bddl", "mesh_grid_mm": 0.0, "flow_noise": 1.0,
 }
 
 

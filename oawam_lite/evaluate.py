@@ -196,7 +196,8 @@ def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | N
                 noise_pct: int | None = None):
     """The worker's policy for `checkpoint` (loaded once per process); `replan` sets its query interval
     (default: the checkpoint's chunk, the paper's "every 16 steps"), `euler_steps` its action head's Euler
-    steps (default: the checkpoint's) and `noise_pct` the scale of its initial noise (default 100: N(0, I)),
+    steps (default: the checkpoint's) and `noise_pct` the scale of its initial noise (default: the checkpoint's
+    `flow_noise`, 1 = N(0, I) before the field existed),
     so every job sets all three and none inherits the previous job's."""
     if _WORKER.get("checkpoint") != checkpoint:
         import torch
@@ -212,7 +213,7 @@ def _policy_for(checkpoint: str, replan: int | None = None, euler_steps: int | N
         raise ValueError(f"replan must be in 1..{policy.cfg.chunk} (the chunk length), got {replan}")
     policy.replan = k
     policy.euler_steps = int(euler_steps or policy.cfg.euler_steps)
-    policy.noise_scale = 1.0 if noise_pct is None else int(noise_pct) / 100.0
+    policy.noise_scale = float(policy.cfg.flow_noise) if noise_pct is None else int(noise_pct) / 100.0
     return policy
 
 
@@ -410,8 +411,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     `euler_steps` (the action head's Euler steps, default `cfg.euler_steps` = 4): axis `euler<k>`; and
     `mesh_grid_mm` (render the visual meshes on a grid of k mm, `sim.env.simplify_visual_meshes`, default the
     checkpoint's `mesh_grid_mm`, 0 = LIBERO's meshes): axis `mesh<k>`; and `noise_pct` (the action head's
-    initial noise A^0 ~ N(0, (k/100)^2 I) instead of the paper's N(0, I); 0: the Euler integration starts from
-    A^0 = 0 and the policy is deterministic): axis `noise<k>`.
+    initial noise A^0 ~ N(0, (k/100)^2 I); default the checkpoint's `flow_noise`: 1, the paper's N(0, I), for the
+    checkpoints trained before the field existed, 0 for the lite preset's since; 0: the Euler integration starts
+    from A^0 = 0 and the policy is deterministic): axis `noise<k>`.
     """
     if init_from not in ("fixed", "demos"):
         raise ValueError(f"init_from must be 'fixed' (LIBERO's init states) or 'demos', got '{init_from}'")
@@ -420,7 +422,7 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     import pandas as pd
 
     from .checkpoint import read_meta, resolve
-    from .config import SUITE_MAX_STEPS, get_config
+    from .config import BEFORE_FIELD_EXISTED, SUITE_MAX_STEPS, get_config
 
     folder = resolve(checkpoint)
     meta = read_meta(folder)
@@ -442,8 +444,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
         _study_tag("euler_steps", "euler", euler_steps, n_euler, None, "a positive int", axis, init_from),
         _study_tag("mesh_grid_mm", "mesh", mesh_grid_mm, int(recorded.get("mesh_grid_mm", 0)), None,
                    "a positive int (mm)", axis, init_from),
-        _study_tag("noise_pct", "noise", noise_pct, 100, 100, "in 0..100 (percent of the paper's N(0, I) scale)",
-                   axis, init_from, lower=0)) if t]
+        _study_tag("noise_pct", "noise", noise_pct,
+                   round(100 * float(recorded.get("flow_noise", BEFORE_FIELD_EXISTED["flow_noise"]))), 100,
+                   "in 0..100 (percent of the paper's N(0, I) scale)", axis, init_from, lower=0)) if t]
     if tags:
         row_axis = "_".join(tags)
     done = _done_episodes(out_csv, sha)

@@ -102,8 +102,9 @@ def _meta(path: Path) -> dict | None:
 
 
 # training fields that may differ between a finished run and today's plan without making it another recipe:
-# the number of cycles (a plan with more cycles reuses the first ones), the stage (rebuilt per run), the notes
-_SAME_RECIPE_ANYWAY = frozenset({"stage", "stage2_cycles", "extra"})
+# the number of cycles (a plan with more cycles reuses the first ones), the stage (rebuilt per run), the notes, and
+# the action head's initial noise at inference (flow_noise: no training step reads it)
+_SAME_RECIPE_ANYWAY = frozenset({"stage", "stage2_cycles", "extra", "flow_noise"})
 
 
 def recipe_drift(meta: dict, cfg: Config) -> list[str]:

@@ -32,7 +32,7 @@ REGEN = "Stage-II updates, the family retrained on today's demos (checkpoints/re
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
-# (panel, curve, x, row file, checkpoint folder whose weights the rows must carry)
+# (panel, curve, x, row file, checkpoint folder whose weights the rows must carry[, row axis, default "none"])
 POINTS = [
     (UPDATES, "V0", 2000, PRESET_ROWS[2000], C / "lite_V0_stage2"),
     (UPDATES, "V0", 4000, PRESET_ROWS[4000], C / "lite_V0_stage2_x2"),
@@ -40,6 +40,14 @@ POINTS = [
     (UPDATES, "V0", 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
     (UPDATES, "V0", 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
 ]
+# the same chain's checkpoints with the action head's Euler started from A^0 = 0 (`oawam eval --noise-pct 0`,
+# an inference study: rows with axis noise0; docs/training.md, "A deterministic sampler")
+NOISE0 = "V0, Euler from A^0 = 0 (eval --noise-pct 0)"
+for _upd, _cyc in ((2000, ""), (4000, "_x2"), (6000, "_x3"), (8000, "_x4")):
+    POINTS.append((UPDATES, NOISE0, _upd, R / f"learning_curve/eval_V0_nopast_noise0_{_upd}upd_libero_object.csv",
+                   C / f"lite_V0_stage2{_cyc}", "noise0"))
+POINTS.append((UPDATES, NOISE0, 10000, R / "studies/eval_V0_nopast_x5_noise0_libero_object.csv",
+               C / "lite_V0_stage2_x5", "noise0"))
 # the other variants' chains (same recipe and data): cycle k's rows in learning_curve/, the fifth cycle's (the
 # shipped checkpoint's) in the variant's evaluation file; points whose rows are not there yet are left out
 _LITE = get_config("lite")
@@ -68,11 +76,11 @@ for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     ]
 
 
-def _rows(path: Path, checkpoint: Path) -> pd.DataFrame | None:
+def _rows(path: Path, checkpoint: Path, axis: str = "none") -> pd.DataFrame | None:
     if not path.is_file():
         return None
     df = pd.read_csv(path)
-    df = df[(df["axis"] == "none") & (df["init_state"] < 10)]
+    df = df[(df["axis"] == axis) & (df["init_state"] < 10)]
     meta = checkpoint / "meta.json"
     if meta.is_file():  # rows of other weights (a file holding several runs) are not this point's
         df = df[df["weights_sha256"] == json.loads(meta.read_text())["weights_sha256"]]
@@ -88,8 +96,8 @@ def main() -> None:
     ap.add_argument("--out", default=str(REPO / "docs" / "plots" / "learning_curve.png"))
     a = ap.parse_args()
     panels: dict = {}
-    for panel, curve, x, path, ck in POINTS:
-        df = _rows(path, ck)
+    for panel, curve, x, path, ck, *axis in POINTS:
+        df = _rows(path, ck, *axis)
         if df is None:
             print(f"left out: {panel}, {curve} at x = {x} (no rows of {ck.name}'s weights in {path.relative_to(REPO)} yet)")
             continue

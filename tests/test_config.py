@@ -31,6 +31,17 @@ def test_unknown_field_and_bad_values_name_the_field():
         get_config("lite", suites=("libero_99",))
     with pytest.raises(ValueError, match="'addr_dim'"):
         get_config("debug", addr_dim=64)
+    with pytest.raises(ValueError, match="'flow_noise'"):
+        get_config("lite", flow_noise=-0.5)
+
+
+def test_action_head_noise_paper_and_lite():
+    """The paper integrates from A^0 ~ N(0, I); the lite preset from A^0 = 0 (a stated departure of inference),
+    and a checkpoint that does not record the field was trained and measured with the paper's."""
+    from oawam_lite.config import BEFORE_FIELD_EXISTED
+
+    assert get_config("paper").flow_noise == 1.0 and get_config("debug").flow_noise == 1.0
+    assert get_config("lite").flow_noise == 0.0 and BEFORE_FIELD_EXISTED["flow_noise"] == 1.0
 
 
 def test_presets_are_frozen_and_variants_derive():

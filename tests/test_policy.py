@@ -1,6 +1,8 @@
 """Tests of the closed-loop policy wrapper on synthetic observations (no simulator): history, replanning,
 the t=0 address cache, un-normalization, determinism, and which frames the env must render."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -55,6 +57,9 @@ def test_policy_history_replan_addresses_and_determinism():
     assert not np.allclose(chunks[1.0, 3], chunks[1.0, 4])
     np.testing.assert_array_equal(chunks[0.0, 3], chunks[0.0, 4])
     assert not np.allclose(chunks[0.0, 3], chunks[1.0, 3])
+    # the config's flow_noise is the policy's default (the lite preset's 0: deterministic)
+    assert OAWAMPolicy(pol.model, dataclasses.replace(cfg, flow_noise=0.0), stats, per).noise_scale == 0.0
+    assert OAWAMPolicy(pol.model, cfg, stats, per).noise_scale == cfg.flow_noise == 1.0
 
 
 

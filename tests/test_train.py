@@ -396,3 +396,7 @@ def test_a_switch_added_after_a_checkpoint_counts_at_its_old_value_in_the_plan()
     assert recipe_drift(meta, off) == [] and recipe_drift(meta, cfg) == ["past_action_tokens: checkpoint False vs plan True"]
     meta["config"]["frame_time"] = "window"
     assert "frame_time: checkpoint 'window' vs plan 'episode'" in recipe_drift(meta, off)
+    # the action head's initial noise is read at inference only: a checkpoint from before `flow_noise` existed (the
+    # paper's N(0, I)) chains onto a plan that samples from A^0 = 0 without being another recipe
+    del meta["config"]["frame_time"], meta["config"]["flow_noise"]
+    assert recipe_drift(meta, dataclasses.replace(off, flow_noise=0.0)) == []

@@ -32,13 +32,14 @@ REGEN = "Stage-II updates, the family retrained on today's demos (checkpoints/re
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
+V0_PAPER = "V0, Euler from A^0 ~ N(0, I) (the paper's)"
 # (panel, curve, x, row file, checkpoint folder whose weights the rows must carry[, row axis, default "none"])
 POINTS = [
-    (UPDATES, "V0", 2000, PRESET_ROWS[2000], C / "lite_V0_stage2"),
-    (UPDATES, "V0", 4000, PRESET_ROWS[4000], C / "lite_V0_stage2_x2"),
-    (UPDATES, "V0", 6000, R / "learning_curve/eval_V0_nopast_6000upd_libero_object.csv", C / "lite_V0_stage2_x3"),
-    (UPDATES, "V0", 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
-    (UPDATES, "V0", 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
+    (UPDATES, V0_PAPER, 2000, PRESET_ROWS[2000], C / "lite_V0_stage2"),
+    (UPDATES, V0_PAPER, 4000, PRESET_ROWS[4000], C / "lite_V0_stage2_x2"),
+    (UPDATES, V0_PAPER, 6000, R / "learning_curve/eval_V0_nopast_6000upd_libero_object.csv", C / "lite_V0_stage2_x3"),
+    (UPDATES, V0_PAPER, 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
+    (UPDATES, V0_PAPER, 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
 ]
 # the same chain's checkpoints with the action head's Euler started from A^0 = 0 (`oawam eval --noise-pct 0`,
 # an inference study: rows with axis noise0; docs/training.md, "A deterministic sampler")
@@ -86,6 +87,9 @@ def _rows(path: Path, checkpoint: Path, axis: str = "none") -> pd.DataFrame | No
         df = df[df["weights_sha256"] == json.loads(meta.read_text())["weights_sha256"]]
         if df.empty:  # e.g. an earlier recipe's rows of the same name: not this checkpoint's point
             return None
+    if len(df) < 100 and not df.duplicated(["task", "init_state"]).any():  # an evaluation still running
+        print(f"left out: {path.relative_to(REPO)} holds {len(df)} of the point's 100 episodes so far")
+        return None
     if len(df) != 100 or df.duplicated(["task", "init_state"]).any():
         raise ValueError(f"{path}: expected the 100 episodes of init states 0-9 x 10 tasks, found {len(df)}")
     return df

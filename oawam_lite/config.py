@@ -249,12 +249,12 @@ PRESETS: dict[str, Config] = {
     # loop (docs/training.md "The past-action tokens: a copycat shortcut"): the same chain trained without them
     # solved 59/100 of libero_object init 0-9 after two cycles against 30/100 with them (exact McNemar p = 4e-5), and
     # 384/500 of the LIBERO protocol after five against 284/500 (p = 2e-13).
-    # A stated departure of inference from App. D (Eq. euler-app): the lite action head integrates from A^0 = 0
-    # instead of A^0 ~ N(0, I) (flow_noise=0, a deterministic policy; docs/training.md "A deterministic sampler"):
-    # the same weights (lite_V0_stage2_x5) solved 441/500 of the LIBERO protocol against 384/500 (p = 5e-8).
+    # flow_noise stays the paper's 1 (A^0 ~ N(0, I)): integrating from A^0 = 0 lifted the first-set V0 _x5 to 441/500
+    # of the LIBERO protocol (from 384/500, p = 5e-8) but cut the regen V0 _x2 to 42/100 (from 58/100, p = 0.004):
+    # checkpoint-dependent, so an inference study (eval --noise-pct 0), not a preset change (docs/training.md).
     "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
                    stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=5,
-                   past_action_tokens=False, flow_noise=0.0),
+                   past_action_tokens=False),
     "paper": Config(
         name="paper", hidden=4096, n_layers=32, n_heads=32, ffn=11008, vocab_size=65536,
         max_positions=4096, addr_dim=32, n_max=16, feat_dim=1024, feat_proj_dim=256, label_dim=256,

@@ -411,9 +411,9 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     `euler_steps` (the action head's Euler steps, default `cfg.euler_steps` = 4): axis `euler<k>`; and
     `mesh_grid_mm` (render the visual meshes on a grid of k mm, `sim.env.simplify_visual_meshes`, default the
     checkpoint's `mesh_grid_mm`, 0 = LIBERO's meshes): axis `mesh<k>`; and `noise_pct` (the action head's
-    initial noise A^0 ~ N(0, (k/100)^2 I); default the checkpoint's `flow_noise`: 1, the paper's N(0, I), for the
-    checkpoints trained before the field existed, 0 for the lite preset's since; 0: the Euler integration starts
-    from A^0 = 0 and the policy is deterministic): axis `noise<k>`.
+    initial noise A^0 ~ N(0, (k/100)^2 I); default the checkpoint's `flow_noise`: 1, the paper's N(0, I), in every
+    preset and for the checkpoints trained before the field existed; 0: the Euler integration starts from A^0 = 0
+    and the policy is deterministic): axis `noise<k>`.
     """
     if init_from not in ("fixed", "demos"):
         raise ValueError(f"init_from must be 'fixed' (LIBERO's init states) or 'demos', got '{init_from}'")

@@ -683,17 +683,29 @@ class ScriptedExpert:
 
     def _knob(self, name: str):
         """(hinge joint id, on threshold) of fixture `name`'s turn-on knob (a vertical hinge), or None."""
-        raw = self.env.raw
-        obj = raw.fixtures_dict.get(name) or raw.objects_dict.get(name)
-        arts = getattr(obj, "object_properties", {}).get("articulation", {}) if obj is not None else {}
+        obj, arts = self._articulation(name)
         if "default_turnon_ranges" not in arts:
             return None
+        hinge = self._vertical_hinge(obj)
+        if hinge is None:
+            return None
+        j, axis = hinge
+        return j, float(min(arts["default_turnon_ranges"])) * np.sign(axis[2])
+
+    def _articulation(self, name: str):
+        """(fixture or object `name`, or None; its LIBERO articulation properties, {} if none)."""
+        raw = self.env.raw
+        obj = raw.fixtures_dict.get(name) or raw.objects_dict.get(name)
+        return obj, (getattr(obj, "object_properties", {}).get("articulation", {}) if obj is not None else {})
+
+    def _vertical_hinge(self, obj):
+        """(joint id, world axis) of the first hinge joint in `obj`'s body subtree whose axis is vertical, or None."""
         m, d = self.env.sim.model._model, self.env.sim.data._data
         for b in body_subtree(m, m.body(obj.root_body).id):
             for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
                 axis = d.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
                 if m.jnt_type[j] == 3 and abs(axis[2]) > 0.9:
-                    return int(j), float(min(arts["default_turnon_ranges"])) * np.sign(axis[2])
+                    return int(j), axis
         return None
 
     def turn_on(self, name: str) -> Iterator[np.ndarray]:
@@ -730,20 +742,16 @@ class ScriptedExpert:
         """(hinge joint id, closing sign (+1: closing raises qpos)) of fixture `name`'s door: an articulated object
         with LIBERO close ranges (and no turn-on ranges: a stove's knob is a vertical hinge too) on a vertical
         hinge, or None (microwave_1: a door on the hinge `microjoint`, open at -1.3 rad, closed above -0.005)."""
-        raw = self.env.raw
-        obj = raw.fixtures_dict.get(name) or raw.objects_dict.get(name)
-        arts = getattr(obj, "object_properties", {}).get("articulation", {}) if obj is not None else {}
+        obj, arts = self._articulation(name)
         if "default_close_ranges" not in arts or "default_turnon_ranges" in arts:
             return None
-        m, d = self.env.sim.model._model, self.env.sim.data._data
-        for b in body_subtree(m, m.body(obj.root_body).id):
-            for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
-                axis = d.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
-                if m.jnt_type[j] == 3 and abs(axis[2]) > 0.9:
-                    closed = float(np.mean(arts["default_close_ranges"]))
-                    opened = float(np.mean(arts.get("default_open_ranges", [m.jnt_range[j].mean()])))
-                    return int(j), 1.0 if closed > opened else -1.0
-        return None
+        hinge = self._vertical_hinge(obj)
+        if hinge is None:
+            return None
+        j = hinge[0]
+        closed = float(np.mean(arts["default_close_ranges"]))
+        opened = float(np.mean(arts.get("default_open_ranges", [self.env.sim.model._model.jnt_range[j].mean()])))
+        return j, 1.0 if closed > opened else -1.0
 
     def _closed(self, name: str) -> bool:
         """LIBERO's own (Close name) check."""

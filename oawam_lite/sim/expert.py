@@ -1083,6 +1083,7 @@ class ScriptedExpert:
             return
         held = object_points(self.env, obj)
         offset = self._grip_offset(obj)
+        yaw = self._fit_yaw(target, pred, held, yaw)
         xy, release_z, clear_z = self._target_place(target, pred, held, self.ee()[2], obj)
         xy = xy + (self.ee()[:2] - xy_frame(held)[0])  # keep the grip's offset from the object's centre
         self.phase = f"carry {obj}"
@@ -1100,6 +1101,26 @@ class ScriptedExpert:
         else:
             yield from self.grip(OPEN)
             yield from self.move(np.r_[xy, clear_z + 0.05], yaw, OPEN, max_steps=20)
+
+    def _fit_yaw(self, target: str, pred: str, held: np.ndarray, yaw: float) -> float:
+        """The hand's yaw for carrying the held object (points `held`) "in" region `target`: turned so that the object's
+        footprint's long axis lies along the region's long axis when the footprint does not fit the region's box as it
+        is but does turned (libero_10 5: a book standing 20 deg off the world x axis, 10.5 x 3 cm, into the caddy's
+        back compartment, 5.6 x 12.4 cm along y; carried unturned it rested on the compartment's walls). Else `yaw`
+        (drawers and regions it fits as it is, or fits neither way, are left as they were)."""
+        m = self.env.sim.model._model
+        if pred != "in" or target not in [m.site(i).name for i in range(m.nsite)] or self._drawer(target) is not None:
+            return yaw
+        _c, half = site_box(self.env, target, self.p.site_sizes)
+        room = 2 * half[:2] - 0.01
+        if np.all(np.ptp(held[:, :2], axis=0) <= room):
+            return yaw
+        _centre, axes, ext = xy_frame(held)
+        long_ax = int(np.argmax(half[:2]))
+        if ext[0] > room[long_ax] or ext[1] > room[1 - long_ax]:
+            return yaw
+        major = float(np.arctan2(axes[0, 1], axes[0, 0]))
+        return self.finger_axis_angle() + _wrap_half_pi((0.0 if long_ax == 0 else np.pi / 2) - major)
 
     def _neighbour_beside_fingers(self, obj: str) -> bool:
         """Whether another object lies where the fingers would go opening wide at the grip site: within 2 cm of the

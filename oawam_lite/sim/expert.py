@@ -53,6 +53,11 @@ class ExpertParams:
     # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
     # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
     push_flat: bool = False
+    # put things "in" a roofed region through its open side (`insert_side`: libero_10 9, the microwave): off, because it
+    # does not work yet (seed 10000, 0/2 traces, 2026-12-21): the mug is lifted by its handle and carried to the
+    # opening, but the open door (-1.31 rad, leaning into the approach) and the front strip leave the 20 cm-wide hand a
+    # ~1 cm corridor; the hand pushes the door and stalls before the mug is over the microwave's floor
+    side_insert: bool = False
     # where a region's extent comes from: "libero" reads LIBERO's own region sizes (`object_sites_dict[site].size`,
     # what its success check reads), with cameras or not. "model" reads MuJoCo's site_size, which robosuite shrinks
     # to 1e-8 in every env with segmentation cameras (robot_env.py: "a hacky way to prevent them from being rendered
@@ -312,6 +317,12 @@ class ScriptedExpert:
         z = np.array([0.0, 0.0, -1.0])
         return grip + self.hand_points_local() @ np.stack([fx, np.cross(z, fx), z])
 
+    def hand_points_rot(self, grip: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """World points of the open hand with its grip site at `grip` and rotation `r` (columns: the hand's x, y
+        (finger axis) and z (approach) axes, as `_pushing_hand` gives)."""
+        y, z = r[:, 1], r[:, 2]
+        return grip + self.hand_points_local() @ np.stack([y, np.cross(z, y), z])
+
     def gripper_width(self) -> float:
         d = self.env.sim.data
         return float(np.linalg.norm(d.xpos[self._fingers[0]] - d.xpos[self._fingers[1]]))
@@ -419,11 +430,14 @@ class ScriptedExpert:
         return len(inner) == 0 or bool(inner[:, 2].max() < pts[:, 2].max() - 0.01)
 
     def _narrow_grasp(self, name: str, pts: np.ndarray, gz: float, centre: np.ndarray, near: np.ndarray,
-                      fixtures: Obstacles):
+                      fixtures: Obstacles, toward: np.ndarray | None = None):
         """A pinch across a narrow part of a solid object too wide to grip whole (a moka pot's handle): finger axis u
         (12 yaws) through a line offset from the centre (1 cm steps); the object's points in the fingers' slab (1 cm
         either side of the line, from 1 cm below to 3 cm above the grip height) must span under the hand's opening
-        less 1.5 cm. Of those, the one nearest the centre whose fingers and open hand clear the rest; None if none."""
+        less 1.5 cm. Of those, the one nearest the centre whose fingers and open hand clear the rest; None if none.
+        `toward` (unit xy): instead the one that lets the object reach furthest past the hand's body the other way
+        (the object's centre behind the grip less the hand body's extent ahead of it), gripped at the middle of the
+        part in the slab (a mug's handle on the side facing an opening the mug goes through: `insert_side`)."""
         solid = _solid_points(self.env, name)  # boxes filled: their corners miss a slab through their middle
         band = solid[(solid[:, 2] > gz - 0.01) & (solid[:, 2] < gz + 0.03)]
         if not len(band):
@@ -440,7 +454,7 @@ class ScriptedExpert:
                 if hi - lo > MAX_OPENING - 0.015:
                     continue
                 # the fingers' paths down must miss the object's other parts beside the slab
-                g = centre + w * off + u * (lo + hi) / 2
+                g = centre + w * (off if toward is None else float(np.mean(pw[sel]))) + u * (lo + hi) / 2
                 fingers = g + np.outer([lo - (lo + hi) / 2 - 0.012, hi - (lo + hi) / 2 + 0.012], u)
                 rest = solid[(solid[:, 2] > gz - 0.01)]
                 hit = np.min(np.linalg.norm(rest[:, None, :2] - fingers[None], axis=-1))
@@ -448,7 +462,12 @@ class ScriptedExpert:
                     continue
                 clear = np.min(np.linalg.norm(near[:, None, :2] - fingers[None], axis=-1)) if len(near) else 1.0
                 clear = min(clear, fixtures.clearance(self.hand_points(np.r_[g, gz], ang)))
-                score = min(clear, 0.05) - 0.3 * abs(off)
+                if toward is None:
+                    score = min(clear, 0.05) - 0.3 * abs(off)
+                else:  # how far the object reaches past the hand's body the other way (into the opening)
+                    hp = self.hand_points(np.r_[g, gz], ang)
+                    hp = hp[hp[:, 2] > gz + 0.045]  # the hand's body above the fingers
+                    score = min(clear, 0.02) + (g - centre) @ toward + float(np.min((hp[:, :2] - g) @ toward))
                 if clear > 0.005 and score > best_score:
                     best, best_score = (g, ang), score
         if best is None:
@@ -737,6 +756,224 @@ class ScriptedExpert:
             if d.qpos[qa] * turn > abs(thresh):
                 return
 
+    # ------------------------------------------------------------ putting things in through a side opening
+    def _side_opening(self, site: str):
+        """How to put something "in" region `site` when its owner roofs it over (a microwave's heating region): None
+        unless most of the region's footprint (5 of 9 points) is under the owner's own static geometry (its door and other jointed
+        parts left out) and one horizontal side is open. Rays from inside the region (3 heights x 3 lateral offsets)
+        along the region box's four horizontal axes: the open side is the one none of them hits the owner's static
+        boxes through. Returns dict(out: unit xy out of the opening, lat: unit xy along it, face: depth -p.out of the
+        roof's front edge, floor: the highest owner top under the region, roof: the lowest owner bottom above it,
+        lat_lo/lat_hi: the free lateral interval at mid height, centre: the region's centre (3,)). Drawers and
+        regions without a roof (baskets, plates, a cabinet's top) give None."""
+        if self._drawer(site) is not None:
+            return None
+        env, m, d = self.env, self.env.sim.model._model, self.env.sim.data._data
+        if site not in env.raw.object_sites_dict:
+            return None
+        owner = next((o for o in list(env.raw.fixtures_dict) + list(env.raw.objects_dict) if site.startswith(o)), None)
+        if owner is None:
+            return None
+        root = m.body((env.raw.fixtures_dict.get(owner) or env.raw.objects_dict.get(owner)).root_body).id
+        static = set()
+        for b in body_subtree(m, root):
+            a, moving = b, False
+            while a not in (0, root):
+                moving |= m.body_jntnum[a] > 0
+                a = m.body_parentid[a]
+            if not moving and not (b == root and m.body_jntnum[b] > 0 and m.jnt_type[m.body_jntadr[b]] != 0):
+                static.add(b)
+        boxes = [(np.array(d.geom_xpos[g]), d.geom_xmat[g].reshape(3, 3).copy(), np.array(m.geom_size[g]))
+                 for g in collision_geoms(m, static) if m.geom_type[g] == 6]  # mjGEOM_BOX
+        if not boxes:
+            return None
+        c, half = site_box(env, site, self.p.site_sizes)
+        pts = [_geom_points(m, d, g) for g in collision_geoms(m, static) if m.geom_type[g] == 6]
+
+        def inside_xy(q, pp):  # q (2,) within the xy hull box of points pp (a box's footprint, world-aligned bound)
+            return np.all(q > pp[:, :2].min(0)) and np.all(q < pp[:, :2].max(0))
+
+        grid = [c[:2] + np.array([fx * half[0], fy * half[1]]) for fx in (-0.6, 0, 0.6) for fy in (-0.6, 0, 0.6)]
+        above = [pp for pp in pts if pp[:, 2].min() > c[2]]
+        below = [pp for pp in pts if pp[:, 2].max() < c[2]]
+        covered = sum(any(inside_xy(q, pp) for pp in above) for q in grid)
+        if covered < 5 or not below:  # the microwave's roof covers 6 of 9 (the region reaches into its control panel)
+            return None
+        roof = min(pp[:, 2].min() for pp in above if any(inside_xy(q, pp) for q in grid))
+        floor = max(pp[:, 2].max() for pp in below if any(inside_xy(q, pp) for q in grid))
+
+        def hit(o, u, reach=0.5):  # distance along u to the first static box of the owner, or inf
+            best = np.inf
+            for pos, mat, size in boxes:
+                ol, ul = (o - pos) @ mat, u @ mat
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t1, t2 = (-size - ol) / ul, (size - ol) / ul
+                lo = np.nanmax(np.where(np.abs(ul) < 1e-12, np.where(np.abs(ol) <= size, -np.inf, np.inf), np.minimum(t1, t2)))
+                hi = np.nanmin(np.where(np.abs(ul) < 1e-12, np.where(np.abs(ol) <= size, np.inf, -np.inf), np.maximum(t1, t2)))
+                if lo <= hi and hi > 0 and lo < reach:
+                    best = min(best, max(lo, 0.0))
+            return best
+
+        zs = floor + (roof - floor) * np.array([0.25, 0.5, 0.75])
+        best = None
+        for k, sgn in ((0, 1), (0, -1), (1, 1), (1, -1)):
+            u = np.zeros(3)
+            u[k] = sgn
+            lat = np.zeros(3)
+            lat[1 - k] = 1.0
+            hits = sum(np.isfinite(hit(np.r_[c[:2], z] + lat * f * half[1 - k], u)) for z in zs for f in (-0.5, 0, 0.5))
+            if best is None or hits < best[0]:
+                best = (hits, u, lat)
+        if best[0] > 0:
+            return None
+        out, lat = best[1][:2], best[2][:2]
+        face = min(float(np.min(-(pp[:, :2] @ out))) for pp in above if any(inside_xy(q, pp) for q in grid))
+        mid = np.r_[c[:2], (floor + roof) / 2]
+        lat_lo, lat_hi = -hit(mid, -np.r_[lat, 0.0]), hit(mid, np.r_[lat, 0.0])
+        lat_lo, lat_hi = float(c[:2] @ lat + max(lat_lo, -1.0)), float(c[:2] @ lat + min(lat_hi, 1.0))
+        return dict(out=out, lat=lat, face=face, floor=float(floor), roof=float(roof), lat_lo=lat_lo, lat_hi=lat_hi,
+                    centre=c)
+
+    def _body_pos(self, obj: str) -> np.ndarray:
+        """The object's body position: what LIBERO's In and On checks read."""
+        return np.array(self.env.sim.data.xpos[self.env.sim.model._model.body(self.env.raw.objects_dict[obj].root_body).id])
+
+    def insert_side(self, obj: str, target: str, side: dict) -> Iterator[np.ndarray]:
+        """Put `obj` "in" a roofed region through its open side (`_side_opening`: a microwave). A top-down hand does
+        not fit under the roof, so the object is gripped by the narrow part furthest out towards the opening (a mug's
+        handle), carried in front of the opening with its bottom 2 cm above the region's floor, slid in as deep as the
+        hand allows with the hand's body outside the roof's front edge, set down and released; then, hand down and
+        tilted (`_pushing_hand`), its near side is pushed in until all of it is 1 cm behind the opening's front (a
+        door must close in front of it) and its body position 1.5 cm inside the region."""
+        p, env = self.p, self.env
+        out, lat = side["out"], side["lat"]
+        depth = lambda q: -(np.asarray(q)[..., :2] @ out)  # noqa: E731 (into the opening)
+        latc = lambda q: np.asarray(q)[..., :2] @ lat  # noqa: E731
+        self.phase = f"grasp {obj}"
+        pts = object_points(env, obj)
+        if pts[:, 2].max() - pts[:, 2].min() > side["roof"] - side["floor"] - 0.03:
+            self.failed_reason = f"{obj} is too tall for {target}"
+            return
+        gz0 = max(pts[:, 2].min() + p.min_grasp_height, pts[:, 2].max() - p.grasp_depth)
+        centre = xy_frame(pts)[0]
+        objects = set().union(*[object_bodies(env, o) for o in env.raw.objects_dict])
+        fixtures = Obstacles(env, self.robot_bodies() | objects, min_top=pts[:, 2].min() + 0.005)
+        others = [object_points(env, o) for o in env.raw.objects_dict if o != obj]
+        others = np.concatenate(others) if others else np.zeros((0, 3))
+        near = others[(others[:, 2] > gz0 - 0.03) & (others[:, 2] < gz0 + 0.12)]
+        grasp = self._narrow_grasp(obj, pts, gz0, centre, near, fixtures, toward=out)
+        if grasp is None:
+            self.failed_reason = f"no grasp of {obj} that keeps the hand out of {target}"
+            return
+        g, yaw, _ = grasp
+        yield from self.travel(np.r_[g[:2], pts[:, 2].max() + p.hover], yaw, OPEN)
+        yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
+        yield from self.grip(CLOSE)
+        z_in = side["floor"] + 0.02 + (g[2] - pts[:, 2].min())  # grip height with the object's bottom 2 cm up
+        yield from self.move(np.r_[g[:2], max(z_in, g[2] + 0.08)], yaw, CLOSE, vmax=p.v_carry, max_steps=40)
+        if object_points(env, obj)[:, 2].min() < pts[:, 2].min() + 0.03:
+            self.failed_reason = f"could not lift {obj}"
+            return
+        held, ee = object_points(env, obj), self.ee()
+        offset = self._grip_offset(obj)
+        body = self._body_pos(obj)
+        # the hand's points above the roof's underside may not pass the roof's front edge
+        hand = self.hand_points(np.r_[ee[:2], z_in], yaw)
+        high = hand[hand[:, 2] > side["roof"] - 0.01]
+        lead = float(depth(high).max() - depth(ee)) if len(high) else 0.0
+        grip_max = side["face"] - 0.01 - lead  # deepest grip-site depth
+        c_depth = float(depth(side["centre"]))
+        want = c_depth - float(depth(body) - depth(ee))  # grip depth putting the body position at the region's centre
+        grip_in = min(want, grip_max)
+        # laterally: the body centred in the free interval, the hand's clearance from the scene's front checked
+        half_lat = (latc(held).max() - latc(held).min()) / 2
+        lat_mid = (side["lat_lo"] + side["lat_hi"]) / 2
+        room = max((side["lat_hi"] - side["lat_lo"]) / 2 - half_lat - 0.01, 0.0)
+        shift = float(latc(body) - latc(ee))  # body's lateral offset from the grip site
+        skip = self.robot_bodies() | object_bodies(env, obj)
+        obst = Obstacles(env, skip)
+        # the later push (`push_in`): fingertips against the object's near side 2.5 cm above the floor, from where
+        # it is set down until that side is 1 cm behind the opening's front
+        tilt = np.radians(35.0)
+        r_push = self._pushing_hand(-out, tilt)
+        tip = 0.013 * np.cos(tilt) + 0.009 * np.sin(tilt) + 0.004
+        near_rel = float(depth(held).min() - depth(ee))
+        z_push = side["floor"] + 0.025
+        push_from, push_to = grip_in + near_rel - tip, side["face"] + 0.01 - tip
+        best = None
+        for f in np.linspace(-1, 1, 9):
+            l_body = lat_mid + f * room
+            gxy = lat * (l_body - shift) - out * grip_in
+            moved = held + np.r_[gxy - ee[:2], z_in - ee[2]]  # the held object there
+            clear = min(obst.clearance(self.hand_points(np.r_[gxy, z_in], yaw), cap=0.03),
+                        obst.clearance(moved, cap=0.03))
+            for dp in (push_from - 0.03, push_from, max(push_to, push_from)):
+                q = np.r_[lat * (l_body - shift) - out * dp, z_push]
+                clear = min(clear, obst.clearance(self.hand_points_rot(q, r_push), cap=0.03))
+            if best is None or clear > best[0] + 1e-6 or (abs(clear - best[0]) < 1e-6 and abs(f) < abs(best[2])):
+                best = (clear, gxy, f)
+        g_in = best[1]
+        # in front of the opening: the held object's deepest point 3 cm short of the roof's front edge
+        ahead = float(depth(held).max() - depth(ee))
+        g_pre = g_in + out * (grip_in + ahead - side["face"] + 0.03)
+        self.phase = f"carry {obj}"
+        yield from self.travel(np.r_[g_pre, z_in], yaw, CLOSE, held=obj)
+        if not self._holding(obj, offset):
+            self.failed_reason = f"dropped {obj} while carrying it"
+            return
+        self.phase = f"place {obj}"
+        yield from self.move(np.r_[g_in, z_in], yaw, CLOSE, vmax=0.4, max_steps=60)
+        yield from self.move(np.r_[g_in, z_in - 0.015], yaw, CLOSE, vmax=0.3, max_steps=20)
+        yield from self.grip(OPEN)
+        up = min(self.ee()[2] + p.grasp_depth + 0.01, side["roof"] + 0.1)  # fingertips above the part it held
+        yield from self.move(np.r_[self.ee()[:2], up], yaw, OPEN, max_steps=20)
+        yield from self.move(np.r_[self.ee()[:2] + out * 0.06, up], yaw, OPEN, max_steps=20)
+        yield from self.push_in(obj, target, side)
+
+    def push_in(self, obj: str, target: str, side: dict, max_steps: int = 80) -> Iterator[np.ndarray]:
+        """Push `obj`, resting inside a side opening (`insert_side`), deeper along it with the closed fingertips, hand
+        down and tilted 35 deg towards the push (`_pushing_hand`: the hand's body trails behind and above them, out
+        from under the roof), 2.5 cm above the floor, until the object's nearest point is 1 cm behind the opening's
+        front and its body position 1.5 cm inside the region (nothing to do if it already is)."""
+        env, out = self.env, side["out"]
+        depth = lambda q: -(np.asarray(q)[..., :2] @ out)  # noqa: E731
+        c, half = site_box(env, target, self.p.site_sizes)
+        near_face = float(depth(c)) - float(np.abs(half[:2]) @ np.abs(out))
+        far_face = float(depth(c)) + float(np.abs(half[:2]) @ np.abs(out))
+
+        def done():
+            q = object_points(env, obj)
+            return depth(q).min() >= side["face"] + 0.01 and depth(self._body_pos(obj)) >= near_face + 0.015
+
+        if done():
+            return
+        self.phase = f"push {obj} into {target}"
+        tilt = np.radians(35.0)
+        r_des = self._pushing_hand(-out, tilt)
+        lead = 0.013 * np.cos(tilt) + 0.009 * np.sin(tilt)  # the fingertips' leading face ahead of the grip site
+        z = side["floor"] + 0.025
+        q = object_points(env, obj)
+        band = q[(q[:, 2] > z - 0.015) & (q[:, 2] < z + 0.03)]
+        band = band if len(band) else q
+        back = band[np.argsort(depth(band))[:5]].mean(0)  # the object's nearest part at push height
+        contact = np.r_[back[:2] + out * (lead + 0.004), z]
+        ee = self.ee()
+        yield from self.move(np.r_[contact[:2] + out * 0.03, max(ee[2], z + 0.08)], r_des, CLOSE, max_steps=40)
+        yield from self.move(np.r_[contact[:2] + out * 0.03, z], r_des, CLOSE, max_steps=40)
+        yield from self.move(contact, r_des, CLOSE, vmax=0.4, max_steps=30)
+        start = self.ee()
+        # deepest the object's body may go: its far side 1 cm short of the region's far face
+        q = object_points(env, obj)
+        room = far_face - 0.01 - float(depth(q).max())
+        for k in range(1, max_steps):
+            if done():
+                break
+            yield self._action(start - np.r_[out, 0.0] * min(0.01 * k, max(room, 0.0) + 0.01), r_des, CLOSE, 0.5)
+        yield from self.move(self.ee() + np.r_[out * 0.08, 0.0], r_des, CLOSE, max_steps=20)
+        yield from self.move(self.ee() + np.r_[0, 0, 0.08], None, OPEN, max_steps=20)
+        if not done():
+            self.failed_reason = f"could not push {obj} into {target}"
+
     # ------------------------------------------------------------ closing drawers and doors
     def _door(self, name: str):
         """(hinge joint id, closing sign (+1: closing raises qpos)) of fixture `name`'s door: an articulated object
@@ -971,6 +1208,9 @@ class ScriptedExpert:
         for step in self.plan:
             if step[0] == "pick_place" and self.p.push_flat and self.pushable(step[1], step[2], step[3]):
                 yield from self.push(step[1], step[2])
+            elif (step[0] == "pick_place" and step[3] == "in" and self.p.side_insert
+                  and (side := self._side_opening(step[2])) is not None):
+                yield from self.insert_side(step[1], step[2], side)
             elif step[0] == "pick_place":
                 yield from self.pick_place(step[1], step[2], step[3])
             elif step[0] == "open_drawer":

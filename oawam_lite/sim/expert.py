@@ -30,6 +30,8 @@ from .settle import EXPERT_SETTLE_STEPS
 POS_SCALE, ROT_SCALE = OSC_POS_SCALE, OSC_ROT_SCALE  # m, rad per unit action (config: robosuite OSC_POSE)
 OPEN, CLOSE = -1.0, 1.0
 MAX_OPENING = 0.075  # widest object extent the Panda hand can close across (m)
+PUSH_TILT = np.radians(35.0)  # the pushing hand's tilt towards the push (`_pushing_hand`)
+PUSH_LEAD = 0.013 * np.cos(PUSH_TILT) + 0.009 * np.sin(PUSH_TILT)  # its fingertips' leading face ahead of the grip site
 
 
 @dataclass(frozen=True)
@@ -894,9 +896,8 @@ class ScriptedExpert:
         obst = Obstacles(env, skip)
         # the later push (`push_in`): fingertips against the object's near side 2.5 cm above the floor, from where
         # it is set down until that side is 1 cm behind the opening's front
-        tilt = np.radians(35.0)
-        r_push = self._pushing_hand(-out, tilt)
-        tip = 0.013 * np.cos(tilt) + 0.009 * np.sin(tilt) + 0.004
+        r_push = self._pushing_hand(-out, PUSH_TILT)
+        tip = PUSH_LEAD + 0.004
         near_rel = float(depth(held).min() - depth(ee))
         z_push = side["floor"] + 0.025
         push_from, push_to = grip_in + near_rel - tip, side["face"] + 0.01 - tip
@@ -948,9 +949,8 @@ class ScriptedExpert:
         if done():
             return
         self.phase = f"push {obj} into {target}"
-        tilt = np.radians(35.0)
-        r_des = self._pushing_hand(-out, tilt)
-        lead = 0.013 * np.cos(tilt) + 0.009 * np.sin(tilt)  # the fingertips' leading face ahead of the grip site
+        r_des = self._pushing_hand(-out, PUSH_TILT)
+        lead = PUSH_LEAD
         z = side["floor"] + 0.025
         q = object_points(env, obj)
         band = q[(q[:, 2] > z - 0.015) & (q[:, 2] < z + 0.03)]
@@ -1028,10 +1028,8 @@ class ScriptedExpert:
         fp = _geom_points(m, d, front)
         c = fp.mean(0)
         c[2] = max(fp[:, 2].min() + 0.01, fp[:, 2].max() - 0.02)
-        tilt = np.radians(35.0)
-        lead = 0.013 * np.cos(tilt) + 0.009 * np.sin(tilt)  # the fingertips' leading face ahead of the grip site
-        contact = c - shut * (float(np.max((fp - c) @ -shut)) + lead + 0.004)  # fingertips just off the front face
-        r_des = self._pushing_hand(shut, tilt)
+        contact = c - shut * (float(np.max((fp - c) @ -shut)) + PUSH_LEAD + 0.004)  # fingertips just off the front face
+        r_des = self._pushing_hand(shut, PUSH_TILT)
         out = contact - shut * 0.08
         ee = self.ee()
         yield from self.move(np.r_[ee[:2], max(ee[2], c[2] + 0.10)], None, CLOSE, max_steps=20)

@@ -222,9 +222,10 @@ def plot_learning_curves(panels: dict[str, dict[str, list[tuple[float, pd.DataFr
     point's rows with its 95% Wilson interval. Writes the PNG at `path`; returns the points drawn (panel, curve, x,
     k, n, pct, lo, hi) so that a reader (and a test) sees the numbers behind each marker."""
     rows = []
-    fig = _figure(figsize=(5 * len(panels), 3.6))
+    fig = _figure(figsize=(5 * len(panels), 4.4))
     axes = fig.subplots(1, len(panels), squeeze=False)[0]
     for ax, (xlabel, curves) in zip(axes, panels.items(), strict=True):
+        labels = []  # (x, pct, text, colour): placed after all curves, apart where two points share an x
         for label, points in curves.items():
             pts = sorted((float(x), rate_of(df)) for x, df in points)
             if not pts or any(r.n == 0 for _, r in pts):
@@ -233,18 +234,27 @@ def plot_learning_curves(panels: dict[str, dict[str, list[tuple[float, pd.DataFr
             p = np.array([r.pct for _, r in pts])
             err = np.array([[r.pct - 100 * r.lo for _, r in pts], [100 * r.hi - r.pct for _, r in pts]])
             ns = sorted({r.n for _, r in pts})
-            ax.errorbar(xs, p, yerr=err, marker="o", capsize=3, label=f"{label} (n={'/'.join(map(str, ns))} per point)")
+            line = ax.errorbar(xs, p, yerr=err, marker="o", capsize=3,
+                               label=f"{label} (n={'/'.join(map(str, ns))} per point)")
             for x, r in pts:
-                ax.annotate(f"{r.k}/{r.n}", (x, r.pct), textcoords="offset points", xytext=(4, -11), fontsize=7)
+                labels.append((x, r.pct, f"{r.k}/{r.n}", line[0].get_color()))
                 rows.append(dict(panel=xlabel, curve=label, x=x, k=r.k, n=r.n, pct=round(r.pct, 1),
                                  lo=round(100 * r.lo, 1), hi=round(100 * r.hi, 1)))
+        for x in sorted({lab[0] for lab in labels}):  # labels of one x: at least 6 points of % apart, in order
+            at_x = sorted((lab for lab in labels if lab[0] == x), key=lambda lab: lab[1])
+            ys = [lab[1] for lab in at_x]
+            for i in range(1, len(ys)):
+                ys[i] = max(ys[i], ys[i - 1] + 6)
+            for (_, _, text, colour), y in zip(at_x, ys, strict=True):
+                ax.annotate(text, (x, y), textcoords="offset points", xytext=(5, -3), fontsize=7, color=colour)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("closed-loop success (%)")
         ax.set_ylim(0, 100)
+        ax.margins(x=0.1)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
     fig.suptitle("Closed-loop learning curves of the lite policies (95% Wilson intervals)", fontsize=10)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     return pd.DataFrame(rows)

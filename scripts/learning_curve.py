@@ -49,6 +49,9 @@ for _upd, _cyc in ((2000, ""), (4000, "_x2"), (6000, "_x3"), (8000, "_x4")):
                    C / f"lite_V0_stage2{_cyc}", "noise0"))
 POINTS.append((UPDATES, NOISE0, 10000, R / "studies/eval_V0_nopast_x5_noise0_libero_object.csv",
                C / "lite_V0_stage2_x5", "noise0"))
+NOISE50 = "V0, Euler from A^0 ~ N(0, 0.5^2 I) (eval --noise-pct 50)"
+POINTS.append((UPDATES, NOISE50, 10000, R / "studies/eval_V0_nopast_x5_noise50_libero_object.csv",
+               C / "lite_V0_stage2_x5", "noise50"))
 # the other variants' chains (same recipe and data): cycle k's rows in learning_curve/, the fifth cycle's (the
 # shipped checkpoint's) in the variant's evaluation file; points whose rows are not there yet are left out
 _LITE = get_config("lite")
@@ -67,6 +70,12 @@ for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-p
         _file = R / (f"regen/eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
                      else f"learning_curve/regen/eval_{_v}_{_upd}upd_libero_object.csv")
         POINTS.append((REGEN, _v, _upd, _file, C / "regen" / f"lite_{run_name(_v, 2, _k)}"))
+# the regen V0 with the two inference studies of the sampler (rows with axis noise0 / noise50)
+for _axis, _curve in (("noise0", NOISE0), ("noise50", NOISE50)):
+    for _k in range(1, _LITE.stage2_cycles + 1):
+        _upd = _LITE.steps[2] * _k
+        POINTS.append((REGEN, _curve, _upd, R / f"learning_curve/regen/eval_V0_{_axis}_{_upd}upd_libero_object.csv",
+                       C / "regen" / f"lite_{run_name('V0', 2, _k)}", _axis))
 for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",

@@ -422,7 +422,18 @@ class ScriptedExpert:
                 return narrow
         if best is None:  # too wide every way (bowls, plates): pinch the rim
             return self._rim_grasp(pts, centre, near, fixtures)
-        return np.array([centre[0], centre[1], gz]), float(best), pts
+        g = np.array([centre[0], centre[1], gz])
+        # the hand's body (20 cm along the finger axis, 6.4 cm across) over the centre can land on a tall neighbour that
+        # the fingertips' check above misses (libero_10 1: the milk carton 9-10 cm beside a 1.8 cm-tall cream cheese box,
+        # across its narrow axis; the hand stalled on the carton's top, 8 cm above the box). Then: a pinch off the
+        # centre along the object, turned, whose whole hand clears the neighbours as well as the fixtures
+        crowd = Obstacles(env, self.robot_bodies() | object_bodies(env, name), min_top=bottom + 0.005)
+        here = crowd.clearance(self.hand_points(g, best))
+        if here < 0.002:
+            alt = self._narrow_grasp(name, pts, gz, centre, near, crowd, inside=0.008)
+            if alt is not None and crowd.clearance(self.hand_points(alt[0], alt[1])) > here + 0.005:
+                return alt
+        return g, float(best), pts
 
     @staticmethod
     def _hollow(pts: np.ndarray, centre: np.ndarray) -> bool:
@@ -432,14 +443,16 @@ class ScriptedExpert:
         return len(inner) == 0 or bool(inner[:, 2].max() < pts[:, 2].max() - 0.01)
 
     def _narrow_grasp(self, name: str, pts: np.ndarray, gz: float, centre: np.ndarray, near: np.ndarray,
-                      fixtures: Obstacles, toward: np.ndarray | None = None):
+                      fixtures: Obstacles, toward: np.ndarray | None = None, inside: float = 0.0):
         """A pinch across a narrow part of a solid object too wide to grip whole (a moka pot's handle): finger axis u
         (12 yaws) through a line offset from the centre (1 cm steps); the object's points in the fingers' slab (1 cm
         either side of the line, from 1 cm below to 3 cm above the grip height) must span under the hand's opening
         less 1.5 cm. Of those, the one nearest the centre whose fingers and open hand clear the rest; None if none.
         `toward` (unit xy): instead the one that lets the object reach furthest past the hand's body the other way
         (the object's centre behind the grip less the hand body's extent ahead of it), gripped at the middle of the
-        part in the slab (a mug's handle on the side facing an opening the mug goes through: `insert_side`)."""
+        part in the slab (a mug's handle on the side facing an opening the mug goes through: `insert_side`).
+        `inside` > 0: the object's points in the slab must reach that far past the line on both sides (the fingers'
+        pads on the object, not on its end: an off-centre pinch of a box, `plan_grasp`)."""
         solid = _solid_points(self.env, name)  # boxes filled: their corners miss a slab through their middle
         band = solid[(solid[:, 2] > gz - 0.01) & (solid[:, 2] < gz + 0.03)]
         if not len(band):
@@ -451,6 +464,9 @@ class ScriptedExpert:
             for off in np.arange(-0.1, 0.1001, 0.01):
                 sel = np.abs(pw - off) < 0.01
                 if sel.sum() < 2:
+                    continue
+                wide = pw[np.abs(pw - off) < 0.02]  # the box fill's grid is up to 7 mm coarse: look 2 cm either side
+                if inside and (wide.min() > off - inside or wide.max() < off + inside):
                     continue
                 lo, hi = pu[sel].min(), pu[sel].max()
                 if hi - lo > MAX_OPENING - 0.015:

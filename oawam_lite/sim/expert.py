@@ -222,6 +222,18 @@ class Obstacles:
                 best = min(best, float(np.min(np.linalg.norm(q[:, None] - sel[None], axis=-1))))
         return best
 
+    def depth(self, q: np.ndarray) -> float:
+        """How deep (m) the deepest point of `q` (N, 3) lies inside any of the boxes (0: none inside; other geoms are
+        not counted)."""
+        qlo, qhi = q.min(0), q.max(0)
+        best = 0.0
+        for pos, mat, size, lo, hi, _g in self.boxes:
+            if np.any(lo > qhi) or np.any(hi < qlo):
+                continue
+            local = np.abs((q - pos) @ mat)
+            best = max(best, float(np.max(np.min(size - local, axis=1))))
+        return best
+
     def top_along(self, a: np.ndarray, b: np.ndarray, radius: float) -> float:
         """Highest obstacle top whose footprint comes within `radius` of the xy segment a -> b (-inf: none)."""
         n = max(2, int(np.linalg.norm(b - a) / 0.01) + 1)
@@ -425,13 +437,14 @@ class ScriptedExpert:
         g = np.array([centre[0], centre[1], gz])
         # the hand's body (20 cm along the finger axis, 6.4 cm across) over the centre can land on a tall neighbour that
         # the fingertips' check above misses (libero_10 1: the milk carton 9-10 cm beside a 1.8 cm-tall cream cheese box,
-        # across its narrow axis; the hand stalled on the carton's top, 8 cm above the box). Then: a pinch off the
-        # centre along the object, turned, whose whole hand clears the neighbours as well as the fixtures
+        # across its narrow axis, the hand's body 1.6-2.4 cm into it; the hand stalled on the carton's top, 8 cm above
+        # the box: "could not lift"). Then: a pinch off the centre along the object, turned, whose whole hand clears the
+        # neighbours as well as the fixtures. A grazing overlap is left alone: the hand's corner pushes a round can
+        # aside (libero_object 1, the tomato sauce: up to 9 mm over seeds 10000-10019, 20/20 as it is)
         crowd = Obstacles(env, self.robot_bodies() | object_bodies(env, name), min_top=bottom + 0.005)
-        here = crowd.clearance(self.hand_points(g, best))
-        if here < 0.002:
+        if crowd.depth(self.hand_points(g, best)) > 0.012:
             alt = self._narrow_grasp(name, pts, gz, centre, near, crowd, inside=0.008)
-            if alt is not None and crowd.clearance(self.hand_points(alt[0], alt[1])) > here + 0.005:
+            if alt is not None and crowd.clearance(self.hand_points(alt[0], alt[1])) > 0.005:
                 return alt
         return g, float(best), pts
 

@@ -185,6 +185,44 @@ def read_meta(path: Path | str) -> dict:
     return meta
 
 
+# Fields that act only at inference and that a shipped checkpoint may change after training, weights untouched.
+INFERENCE_FIELDS = frozenset({"flow_noise"})
+
+
+def set_inference(path: Path | str, why: str, **fields) -> dict:
+    """Record a new value of an inference-only field (`INFERENCE_FIELDS`) in a checkpoint's meta.json.
+
+    The weights and their sha256 stay as they are; meta['config'][field] takes the new value and
+    meta['inference_changes'] gets one entry per call (field, old value, new value, why, when), so a row run
+    before the change can be told from one run after it. `why` must say why (it is shipped). Returns the new meta.
+    """
+    from .config import BEFORE_FIELD_EXISTED, get_config
+
+    bad = sorted(set(fields) - INFERENCE_FIELDS)
+    if bad or not fields:
+        raise ValueError(f"set_inference changes only the inference fields {sorted(INFERENCE_FIELDS)}, got "
+                         f"{bad or 'none'}")
+    if not str(why).strip():
+        raise ValueError("set_inference needs a reason (why=...): it is written into meta.json")
+    folder = resolve(path, need_weights=False)
+    meta = read_meta(folder)
+    stored = meta.get("config")
+    if not isinstance(stored, dict):
+        raise CheckpointError(f"checkpoint '{folder}' records no config in meta.json: nothing to change")
+    for k, v in fields.items():
+        get_config(meta["preset"], **{k: v})  # validates the value (ValueError naming the field)
+    changes = list(meta.get("inference_changes") or [])
+    for k, v in fields.items():
+        old = stored.get(k, BEFORE_FIELD_EXISTED.get(k))
+        stored[k] = v
+        changes.append({"field": k, "old": old, "new": v, "why": str(why),
+                        "at": time.strftime("%Y-%m-%dT%H:%M:%S")})
+    meta["config"], meta["inference_changes"] = stored, changes
+    text = json.dumps(meta, indent=1, sort_keys=False)
+    atomic_write(folder / META, lambda tmp: tmp.write_text(text))
+    return meta
+
+
 def load_weights(path: Path | str, verify: bool = True) -> tuple[dict[str, torch.Tensor], dict]:
     """(state_dict, meta) of a checkpoint. `verify` checks the sha256 recorded in meta.json."""
     from safetensors import SafetensorError

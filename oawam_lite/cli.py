@@ -1,4 +1,5 @@
-"""`oawam` command line: demos | expert | vq | cache | train | train-all | eval | eval-plan | tables | report | bench.
+"""`oawam` command line: demos | expert | vq | cache | train | train-all | eval | set-inference | eval-plan | tables |
+report | bench.
 
 Each subcommand is a thin wrapper over one library function (imported lazily so
 `oawam --help` stays fast); the notebooks call the same functions.
@@ -119,6 +120,16 @@ def _cmd_eval(a: argparse.Namespace) -> None:
              euler_steps=a.euler_steps, mesh_grid_mm=a.mesh_grid, noise_pct=a.noise_pct)
 
 
+def _cmd_set_inference(a: argparse.Namespace) -> None:
+    from .checkpoint import set_inference
+
+    meta = set_inference(Path(a.checkpoint), a.why, flow_noise=a.noise_pct / 100.0)
+    last = meta["inference_changes"][-1]
+    print(f"[set-inference] {a.checkpoint}: flow_noise {last['old']} -> {last['new']} (weights sha256 "
+          f"{meta.get('weights_sha256', '')[:12]} unchanged). Result rows run before the change carry the same sha256: "
+          f"move them out of the files that new runs append to (an eval skips the episodes a file already holds).")
+
+
 def _cmd_eval_plan(a: argparse.Namespace) -> None:
     from .evalplan import print_table, run_plan
 
@@ -235,6 +246,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the action head's initial noise at K%% of the paper's N(0, I) scale (default: the checkpoint's "
                         "flow_noise; 0: deterministic, Euler from A^0 = 0); rows get axis 'noise<K>'")
     s.set_defaults(fn=_cmd_eval)
+
+    s = sub.add_parser("set-inference", help="change a checkpoint's inference-only setting (the action head's "
+                       "initial noise) in its meta.json, weights untouched, with the reason recorded")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--noise-pct", type=int, required=True,
+                   help="A^0 ~ N(0, (K/100)^2 I) from now on (0: deterministic, Euler from A^0 = 0)")
+    s.add_argument("--why", required=True, help="why (written into meta.json's inference_changes)")
+    s.set_defaults(fn=_cmd_set_inference)
 
     s = sub.add_parser("eval-plan", help="run an evaluation plan of the shipped checkpoints (oawam_lite.evalplan; "
                        "resumable)")

@@ -84,7 +84,7 @@ class Config:
     flow_blocks: int = 8  # residual blocks (paper 8)
     tau_dim: int = 128  # sinusoidal tau embedding (paper 128)
     euler_steps: int = 4  # forward-Euler steps at inference (paper 4)
-    flow_noise: float = 1.0  # inference: Euler from A^0 ~ N(0, flow_noise^2 I) (paper 1); 0 = from A^0 = 0, deterministic
+    flow_noise: float = 1.0  # inference: Euler from A^0 ~ N(0, flow_noise^2 I) (paper 1; the lite preset 0 = from A^0 = 0, deterministic)
     flow_draws: int = 1  # (tau, eps) draws per sample in L_act on one trunk forward (paper: 1)
     role_attention: bool = True  # optional R role queries over slot positions
     n_roles: int = 4  # R (target, reference, tool, distractor)
@@ -249,12 +249,15 @@ PRESETS: dict[str, Config] = {
     # loop (docs/training.md "The past-action tokens: a copycat shortcut"): the same chain trained without them
     # solved 59/100 of libero_object init 0-9 after two cycles against 30/100 with them (exact McNemar p = 4e-5), and
     # 384/500 of the LIBERO protocol after five against 284/500 (p = 2e-13).
-    # flow_noise stays the paper's 1 (A^0 ~ N(0, I)): integrating from A^0 = 0 lifted the first-set V0 _x5 to 441/500
-    # of the LIBERO protocol (from 384/500, p = 5e-8) but cut the regen V0 _x2 to 42/100 (from 58/100, p = 0.004):
-    # checkpoint-dependent, so an inference study (eval --noise-pct 0), not a preset change (docs/training.md).
+    # A second stated departure, from App. D's sampler: the lite action head integrates its flow from A^0 = 0
+    # (flow_noise=0, deterministic) instead of A^0 ~ N(0, I). It is read at inference only (training draws its
+    # noise from N(0, I) as the paper does). Measured on the same episodes (docs/training.md "A deterministic
+    # sampler"): the first-set V0 _x5 solved 441/500 of the LIBERO protocol from A^0 = 0 against 384/500 from N(0, I)
+    # (p = 5e-8); the regen V0 after its fifth cycle 75/100 of init 0-9 against 56/100 (p = 0.0009), after its fourth
+    # 74 against 57 (p = 0.0015). Only the regen chain's second cycle lost from it (42 against 58, p = 0.004).
     "lite": Config(name="lite", se3_bias=False, steps=(200, 100, 2000), demos_per_task=20, demo_noise=0.15,
                    stage2_trunk="full", flow_draws=16, compose_samples=4, stage2_cycles=5,
-                   past_action_tokens=False),
+                   past_action_tokens=False, flow_noise=0.0),
     "paper": Config(
         name="paper", hidden=4096, n_layers=32, n_heads=32, ffn=11008, vocab_size=65536,
         max_positions=4096, addr_dim=32, n_max=16, feat_dim=1024, feat_proj_dim=256, label_dim=256,

@@ -109,12 +109,13 @@ class FlowActionHead(nn.Module):
         return {"v": v, "target": actions - eps, "tau": tau, "eps": eps}
 
     def sample(self, c: torch.Tensor, steps: int | None = None, generator: torch.Generator | None = None,
-               noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Eq. 7: forward Euler from A^0 ~ N(0, I) to A^1 in `steps` steps (default cfg.euler_steps)."""
+               noise: torch.Tensor | None = None, scale: float = 1.0) -> torch.Tensor:
+        """Eq. 7: forward Euler from A^0 ~ N(0, scale^2 I) (the paper's scale 1; 0 starts at A^0 = 0, the lite
+        preset's `flow_noise`) to A^1 in `steps` steps (default cfg.euler_steps); `noise` gives A^0 itself."""
         steps = steps or self.default_steps
         B = c.shape[0]
-        a = noise if noise is not None else torch.randn(B, self.horizon, self.action_dim, device=c.device,
-                                                        generator=generator, dtype=c.dtype)
+        a = noise if noise is not None else float(scale) * torch.randn(
+            B, self.horizon, self.action_dim, device=c.device, generator=generator, dtype=c.dtype)
         for i in range(steps):
             tau = torch.full((B,), i / steps, device=c.device, dtype=c.dtype)
             a = a + self.velocity(c, a, tau) / steps

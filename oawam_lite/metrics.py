@@ -92,7 +92,7 @@ def probe_batch(model, batch: dict, donor: dict | None, unnormalize, seed: int) 
     out = dict(perm_kl=float("nan"), action_l2=float("nan"), insertion_drift=float("nan"))
     g = torch.Generator().manual_seed(seed)
     H, A = model.cfg.chunk, model.cfg.action_dim
-    noise = torch.randn(1, H, A, generator=g)
+    noise = float(model.cfg.flow_noise) * torch.randn(1, H, A, generator=g)  # the checkpoint's sampler (0: A^0 = 0)
     with torch.no_grad():
         enc = model.encode(batch)
         a0 = model.action_head.sample(enc["cond"], None, noise=noise)[0]

@@ -215,6 +215,7 @@ class OAWAM(nn.Module):
 
     @torch.no_grad()
     def sample_actions(self, batch: dict, steps: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
-        """(B, H, 7) normalized action chunk by forward Euler (cfg.euler_steps unless `steps`)."""
+        """(B, H, 7) normalized action chunk by forward Euler (cfg.euler_steps unless `steps`) from A^0 ~
+        N(0, cfg.flow_noise^2 I)."""
         c = self.encode(batch)["cond"]
-        return self.action_head.sample(c, steps or self.cfg.euler_steps, generator)
+        return self.action_head.sample(c, steps or self.cfg.euler_steps, generator, scale=self.cfg.flow_noise)

@@ -48,7 +48,7 @@ class OAWAMPolicy:
         if not 1 <= self.replan <= cfg.chunk:
             raise ValueError(f"replan must be in 1..cfg.chunk={cfg.chunk}, got {replan}")
         self.euler_steps = int(euler_steps or cfg.euler_steps)
-        self.noise_scale = float(cfg.flow_noise)  # the action head's A^0 ~ N(0, noise_scale^2 I) (the config's flow_noise: 1 in every preset)
+        self.noise_scale = float(cfg.flow_noise)  # the action head's A^0 ~ N(0, noise_scale^2 I) (the config's flow_noise: 1 = the paper's, 0 in the lite preset)
         self.variant = variant
         self.generator = torch.Generator().manual_seed(0)
         self._episode = False

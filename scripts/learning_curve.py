@@ -39,7 +39,8 @@ POINTS = [
     (UPDATES, V0_PAPER, 4000, PRESET_ROWS[4000], C / "lite_V0_stage2_x2"),
     (UPDATES, V0_PAPER, 6000, R / "learning_curve/eval_V0_nopast_6000upd_libero_object.csv", C / "lite_V0_stage2_x3"),
     (UPDATES, V0_PAPER, 8000, R / "learning_curve/eval_V0_nopast_8000upd_libero_object.csv", C / "lite_V0_stage2_x4"),
-    (UPDATES, V0_PAPER, 10000, R / "eval_V0_libero_object.csv", C / "lite_V0_stage2_x5"),
+    # the shipped _x5 integrates from A^0 = 0 since 2026-12-21 (`oawam set-inference`); its N(0, I) rows are a study now
+    (UPDATES, V0_PAPER, 10000, R / "studies/eval_V0_x5_noise100_libero_object.csv", C / "lite_V0_stage2_x5", "noise100"),
 ]
 # the same chain's checkpoints with the action head's Euler started from A^0 = 0 (`oawam eval --noise-pct 0`,
 # an inference study: rows with axis noise0; docs/training.md, "A deterministic sampler")
@@ -60,7 +61,10 @@ for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
         _upd = _LITE.steps[2] * _k
         _file = R / (f"eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
                      else f"learning_curve/eval_{_v}_{_upd}upd_libero_object.csv")
-        POINTS.append((UPDATES, _v, _upd, _file, C / f"lite_{run_name(_v, 2, _k)}"))
+        _axis = ["none"]
+        if _v == "holistic" and _k == _LITE.stage2_cycles:  # its x1-x4 rows are from N(0, I), as V0's above
+            _file, _axis = R / "studies/eval_holistic_x5_noise100_libero_object.csv", ["noise100"]
+        POINTS.append((UPDATES, _v, _upd, _file, C / f"lite_{run_name(_v, 2, _k)}", *_axis))
 # the family retrained on the demos today's code makes (docs/training.md, "The regen family"): cycle k's rows in
 # learning_curve/regen/, the fifth cycle's in the family's evaluation plan file (`oawam eval-plan full --results
 # data/results/regen`), left out of the tables until it becomes the shipped family

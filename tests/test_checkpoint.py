@@ -222,3 +222,28 @@ def test_a_field_added_later_loads_at_the_value_from_before_it_existed(tmp_path,
     with pytest.warns(ckpt.ConfigDriftWarning, match="past_action_tokens: checkpoint True vs preset False"):
         model, _ = ckpt.load_model(folder)
     assert model.cfg.past_action_tokens is True
+
+
+def test_set_inference_changes_the_sampler_not_the_weights(tmp_path):
+    """A shipped checkpoint's action-head noise can change after training: meta.json records the new value and
+    the change (old, new, why), the weights and their sha256 stay, the loaded model uses it; nothing else can."""
+    folder = _save_with_config(tmp_path, get_config("debug", stage=2))
+    before = json.loads((folder / ckpt.META).read_text())
+    weights = (folder / ckpt.WEIGHTS).read_bytes()
+    meta = ckpt.set_inference(folder, "measured better from A^0 = 0", flow_noise=0.0)
+    assert (folder / ckpt.WEIGHTS).read_bytes() == weights
+    assert meta["weights_sha256"] == before["weights_sha256"] and meta["config"]["flow_noise"] == 0.0
+    change = meta["inference_changes"][-1]
+    assert (change["field"], change["old"], change["new"]) == ("flow_noise", 1.0, 0.0)
+    assert change["why"] == "measured better from A^0 = 0"
+    with pytest.warns(ckpt.ConfigDriftWarning, match="flow_noise: checkpoint 0.0 vs preset 1.0"):
+        model, _ = ckpt.load_model(folder)
+    assert model.cfg.flow_noise == 0.0
+    for bad, match in (({"key_mask": False}, "only the inference fields"), ({}, "only the inference fields"),
+                       ({"flow_noise": 2.0}, "'flow_noise'")):
+        with pytest.raises(ValueError, match=match):
+            ckpt.set_inference(folder, "why", **bad)
+    with pytest.raises(ValueError, match="needs a reason"):
+        ckpt.set_inference(folder, " ", flow_noise=0.5)
+    assert json.loads((folder / ckpt.META).read_text())["config"]["flow_noise"] == 0.0  # the refusals wrote nothing
+    assert len(json.loads((folder / ckpt.META).read_text())["inference_changes"]) == 1

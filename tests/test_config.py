@@ -36,13 +36,13 @@ def test_unknown_field_and_bad_values_name_the_field():
 
 
 def test_action_head_noise_paper_and_lite():
-    """Every preset integrates from the paper's A^0 ~ N(0, I) (A^0 = 0 is an inference study, eval --noise-pct 0),
-    and a checkpoint that does not record the field was measured with the paper's."""
+    """The paper and debug presets integrate from App. D's A^0 ~ N(0, I); the lite preset from A^0 = 0 (a stated
+    departure, docs/training.md); a checkpoint that does not record the field was measured with the paper's."""
     from oawam_lite.config import BEFORE_FIELD_EXISTED
 
     assert get_config("paper").flow_noise == 1.0 and get_config("debug").flow_noise == 1.0
-    assert get_config("lite").flow_noise == 1.0 and BEFORE_FIELD_EXISTED["flow_noise"] == 1.0
-    assert get_config("lite", flow_noise=0.0).flow_noise == 0.0
+    assert get_config("lite").flow_noise == 0.0 and BEFORE_FIELD_EXISTED["flow_noise"] == 1.0
+    assert get_config("lite", flow_noise=0.5).flow_noise == 0.5
 
 
 def test_presets_are_frozen_and_variants_derive():

@@ -56,6 +56,23 @@ def test_euler_integrates_a_constant_velocity_exactly():
     assert torch.allclose(out, noise + torch.arange(cfg.chunk * 7).float().view(cfg.chunk, 7), atol=1e-5)
 
 
+def test_the_initial_noise_scale_and_the_deterministic_sampler():
+    """A^0 ~ N(0, scale^2 I): scale 0 (the lite preset's flow_noise) starts at A^0 = 0 whatever the generator's
+    seed; a scale s draws s times the N(0, I) draw of the same seed."""
+    cfg = get_config("debug")
+    torch.manual_seed(0)
+    head = FlowActionHead(cfg)
+    c = head.condition(torch.randn(2, cfg.hidden))
+    with torch.no_grad():
+        zero = head.sample(c, noise=torch.zeros(2, cfg.chunk, 7))
+        draws = [head.sample(c, generator=torch.Generator().manual_seed(s), scale=0.0) for s in (1, 2)]
+        half = head.sample(c, generator=torch.Generator().manual_seed(3), scale=0.5)
+        eps = torch.randn(2, cfg.chunk, 7, generator=torch.Generator().manual_seed(3))
+        assert torch.equal(draws[0], zero) and torch.equal(draws[1], zero)
+        assert torch.allclose(half, head.sample(c, noise=0.5 * eps))
+        assert not torch.allclose(half, zero)
+
+
 def test_flow_head_learns_a_2d_toy_and_4_vs_8_euler_steps_agree():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matmuls: one thread is fastest on a shared 2-core machine

@@ -44,7 +44,7 @@ POINTS = [
 ]
 # the same chain's checkpoints with the action head's Euler started from A^0 = 0 (`oawam eval --noise-pct 0`,
 # an inference study: rows with axis noise0; docs/training.md, "A deterministic sampler")
-NOISE0 = "V0, Euler from A^0 = 0 (eval --noise-pct 0)"
+NOISE0 = "V0, Euler from A^0 = 0 (the lite preset since 2026-12-21)"
 for _upd, _cyc in ((2000, ""), (4000, "_x2"), (6000, "_x3"), (8000, "_x4")):
     POINTS.append((UPDATES, NOISE0, _upd, R / f"learning_curve/eval_V0_nopast_noise0_{_upd}upd_libero_object.csv",
                    C / f"lite_V0_stage2{_cyc}", "noise0"))
@@ -62,9 +62,14 @@ for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
         _file = R / (f"eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
                      else f"learning_curve/eval_{_v}_{_upd}upd_libero_object.csv")
         _axis = ["none"]
-        if _v == "holistic" and _k == _LITE.stage2_cycles:  # its x1-x4 rows are from N(0, I), as V0's above
-            _file, _axis = R / "studies/eval_holistic_x5_noise100_libero_object.csv", ["noise100"]
-        POINTS.append((UPDATES, _v, _upd, _file, C / f"lite_{run_name(_v, 2, _k)}", *_axis))
+        _curve = _v
+        if _v == "holistic":  # the first set's holistic was measured from N(0, I) before the preset took A^0 = 0
+            _curve = "holistic, from N(0, I)"
+            if _k == _LITE.stage2_cycles:
+                _file, _axis = R / "studies/eval_holistic_x5_noise100_libero_object.csv", ["noise100"]
+        POINTS.append((UPDATES, _curve, _upd, _file, C / f"lite_{run_name(_v, 2, _k)}", *_axis))
+POINTS.append((UPDATES, "holistic, from A^0 = 0 (the preset)", 10000, R / "eval_holistic_libero_object.csv",
+               C / "lite_holistic_stage2_x5"))
 # the family retrained on the demos today's code makes (docs/training.md, "The regen family"): cycle k's rows in
 # learning_curve/regen/, the fifth cycle's in the family's evaluation plan file (`oawam eval-plan full --results
 # data/results/regen`), left out of the tables until it becomes the shipped family
@@ -73,7 +78,7 @@ for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-p
         _upd = _LITE.steps[2] * _k
         _file = R / (f"regen/eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
                      else f"learning_curve/regen/eval_{_v}_{_upd}upd_libero_object.csv")
-        POINTS.append((REGEN, _v, _upd, _file, C / "regen" / f"lite_{run_name(_v, 2, _k)}"))
+        POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd, _file, C / "regen" / f"lite_{run_name(_v, 2, _k)}"))
 # the regen V0 with the two inference studies of the sampler (rows with axis noise0 / noise50)
 for _axis, _curve in (("noise0", NOISE0), ("noise50", NOISE50)):
     for _k in range(1, _LITE.stage2_cycles + 1):

@@ -217,7 +217,7 @@ def set_inference(path: Path | str, why: str, **fields) -> dict:
         stored[k] = v
         changes.append({"field": k, "old": old, "new": v, "why": str(why),
                         "at": time.strftime("%Y-%m-%dT%H:%M:%S")})
-    meta["config"], meta["inference_changes"] = stored, changes
+    meta["inference_changes"] = changes  # meta["config"] is `stored`, changed in place
     text = json.dumps(meta, indent=1, sort_keys=False)
     atomic_write(folder / META, lambda tmp: tmp.write_text(text))
     return meta

@@ -39,7 +39,7 @@ def open_loop(checkpoint: Path | str, split: str = "val", n: int = 256, seed: in
         for s in range(0, len(idx), batch):
             samples = [ds[int(i)] for i in idx[s:s + batch]]
             b = collate(samples, cfg)
-            pred = model.action_head.sample(model.encode(b)["cond"], cfg.euler_steps, g, scale=cfg.flow_noise).numpy()
+            pred = model.sample_actions(b, cfg.euler_steps, g).numpy()  # A^0 ~ N(0, cfg.flow_noise^2 I)
             tgt, m = b["actions"].numpy(), b["action_mask"].numpy().astype(float)[..., None]
             se_pol += (((pred - tgt) ** 2) * m).sum((0, 1))
             se_mean += (((mean_chunk[None] - tgt) ** 2) * m).sum((0, 1))

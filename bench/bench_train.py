@@ -20,7 +20,7 @@ Peak memory = the subprocess's peak resident set size (ru_maxrss), and its incre
 after imports and data loading. The ratio stage 0 / plain compares like with like (full trunk
 trained in both; goal >= 0.9). Prints, never asserts.
 
-    .venv/bin/python bench/bench_train.py [--preset lite] [--steps 5] [--threads 1]
+    .venv/bin/python bench/bench_train.py [--preset lite] [--steps 5] [--threads 1] [--profile | --bf16]
 """
 
 from __future__ import annotations
@@ -43,12 +43,15 @@ KINDS = ("plain", "stage0", "stage0-nose3", "stage1", "stage2", "stage2-old")
 # the slot tokenizer, the action head and the optimizer.
 PROFILE = {"stage2-nocompose": dict(use_compose=False), "stage2-noworld": dict(use_world=False),
            "stage2-novq": dict(lambda_vq=0.0), "stage2-K1": dict(flow_draws=1)}
+# --bf16: the same Stage-II update with the forward under bf16 autocast on the CPU (`cpu_bf16`), beside fp32
+BF16 = {"stage2-bf16": dict(cpu_bf16=True), "stage0-bf16": dict(cpu_bf16=True)}
 PROFILE_PIECES = {"stage2-nocompose": "second forward of L_compose", "stage2-noworld": "world head + L_world",
                   "stage2-novq": "VQ logits over the vocabulary + L_vq", "stage2-K1": "the K-1 extra flow-matching draws"}
 LABELS = {"plain": "plain causal trunk", "stage0": "OA-WAM stage 0", "stage0-nose3": "  same, no SE(3) bias",
           "stage1": "OA-WAM stage I", "stage2": "OA-WAM stage II", "stage2-old": "  stage II, old recipe",
           "stage2-nocompose": "  II without L_compose", "stage2-noworld": "  II without L_world",
-          "stage2-novq": "  II without L_vq", "stage2-K1": "  II with 1 draw", "collate": "sampler + collate"}
+          "stage2-novq": "  II without L_vq", "stage2-K1": "  II with 1 draw", "collate": "sampler + collate",
+          "stage2-bf16": "  II, bf16 autocast", "stage0-bf16": "  0, bf16 autocast"}
 # The Stage-II recipe of the lite preset before the working-policy change (LoRA r=8 on a frozen trunk, one
 # flow-matching draw per sample, L_compose's second forward on the whole batch): the bench's "old" row.
 OLD_STAGE2 = dict(stage2_trunk="lora", flow_draws=1, compose_samples=0)
@@ -149,7 +152,7 @@ def run_one(kind: str, preset: str, cache: Path, steps: int, threads: int) -> di
     else:
         stage = int(kind[len("stage")])
         with tempfile.TemporaryDirectory() as tmp:
-            extra = OLD_STAGE2 if kind.endswith("-old") else PROFILE.get(kind, {})
+            extra = OLD_STAGE2 if kind.endswith("-old") else PROFILE.get(kind) or BF16.get(kind, {})
             c = get_config(preset, stage=stage, se3_bias=not kind.endswith("-nose3") and get_config(preset).se3_bias,
                            **extra)
             out = train(c, "V0", steps=steps, out_dir=Path(tmp) / "ck", dataset=ds, progress=False)
@@ -173,6 +176,8 @@ def main(argv=None) -> None:
     p.add_argument("--kinds", default=",".join(KINDS))
     p.add_argument("--profile", action="store_true",
                    help="Stage II new vs old recipe, and where one Stage-II update's time goes")
+    p.add_argument("--bf16", action="store_true",
+                   help="Stage 0 and Stage II in fp32 beside the same updates under bf16 autocast (cpu_bf16)")
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # internal: run one row, print JSON
     p.add_argument("--cache", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -186,7 +191,8 @@ def main(argv=None) -> None:
               f"{a.steps} updates per row, threads={a.threads}, each row in its own process")
         rows = []
         env = dict(os.environ, OMP_NUM_THREADS=str(a.threads))
-        kinds = ["stage2", "stage2-old", *PROFILE, "collate"] if a.profile else a.kinds.split(",")
+        kinds = (["stage2", "stage2-old", *PROFILE, "collate"] if a.profile
+                 else ["stage0", "stage0-bf16", "stage2", "stage2-bf16"] if a.bf16 else a.kinds.split(","))
         for kind in kinds:
             r = subprocess.run([sys.executable, __file__, "--one", kind, "--preset", a.preset, "--cache", str(cache),
                                 "--steps", str(a.steps), "--threads", str(a.threads)], capture_output=True, text=True,
@@ -230,6 +236,11 @@ def main(argv=None) -> None:
                 name = PROFILE_PIECES.get(r["kind"], "sampler + collation").replace("K-1", str(new["K"] - 1))
                 print(f"    {name:40s} {cost:>7.3f} CPU-s  ({100 * cost / full:4.1f}%)")
         print(f"    {'trunk fwd+bwd, slots, action head, optim':40s} {rest:>7.3f} CPU-s  ({100 * rest / full:4.1f}%)")
+    for k in ("stage0", "stage2"):
+        f32, b16 = (next((r for r in rows if r["kind"] == kk), None) for kk in (k, k + "-bf16"))
+        if f32 and b16:
+            print(f"  {k}: fp32 / bf16 autocast = {f32['cpu_s_per_step'] / b16['cpu_s_per_step']:.2f}x by CPU time, "
+                  f"{f32['s_per_step'] / b16['s_per_step']:.2f}x by wall time (same batches, one process each)")
     peak = max(r["peak_rss_mb"] for r in rows)
     print(f"  peak memory of any row: {peak / 1024:.2f} GB (goal: lite training under ~6 GB)")
 

@@ -114,6 +114,7 @@ class Config:
     betas: tuple[float, float] = (0.9, 0.95)
     weight_decay: float = 0.05
     grad_clip: float = 1.0
+    cpu_bf16: bool = False  # bf16 autocast of the training forward on CPU too (on GPU it is always on, as the paper trains)
     ema_decay: float = 0.999
     stage2_trunk: str = "lora"  # Stage II trunk: "lora" (paper's default route) or "full" (its full-FT alternative)
     lora_r: int = 8  # paper 32
@@ -295,7 +296,7 @@ VARIANTS: dict[str, dict] = {
 TRAINING_FIELDS: frozenset[str] = frozenset({
     "stage",  # rebuilt from meta.json's own 'stage'
     "steps", "stage2_cycles", "batch_size", "lr", "warmup_frac", "min_lr_frac", "oa_anneal_frac", "betas", "weight_decay",
-    "grad_clip", "ema_decay", "stage2_trunk", "lora_r", "lora_alpha", "lora_dropout", "seed",
+    "grad_clip", "cpu_bf16", "ema_decay", "stage2_trunk", "lora_r", "lora_alpha", "lora_dropout", "seed",
     "flow_draws", "compose_samples", "lambda_world", "lambda_vq", "lambda_compose", "lambda_role",
     "lambda_pose", "vq_token_weight", "compose_ramp_frac", "role_until_frac",
     "demos_per_task", "train_demos", "demo_max_steps", "demo_noise", "extra",
@@ -309,6 +310,7 @@ TRAINING_FIELDS: frozenset[str] = frozenset({
 BEFORE_FIELD_EXISTED: dict[str, object] = {
     "past_action_tokens": True, "frame_time": "episode", "train_demos": 0,
     "pose_source": "sim", "slot_source": "sim", "roles_from": "bddl", "mesh_grid_mm": 0.0, "flow_noise": 1.0,
+    "cpu_bf16": False,
 }
 
 

@@ -128,7 +128,8 @@ class OAWAM(nn.Module):
             addr_rows = addr.new_zeros(B, Lq, cfg.addr_dim).masked_scatter(slot_mask[..., None], a_ts)
             if cfg.se3_bias:
                 _need(batch, ("slot_pose",))
-                geometry = relative_se3(batch["slot_pose"].float())  # (B, T, S, S, 6)
+                with torch.autocast(x.device.type, enabled=False):  # rotations in fp32 even under bf16 autocast
+                    geometry = relative_se3(batch["slot_pose"].float())  # (B, T, S, S, 6)
             out["addr"] = addr
         elif slot_mask.any():
             raise ValueError("OAWAM: cfg.use_slots is False (holistic) but 'token_type' has SLOT rows")

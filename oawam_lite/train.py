@@ -655,7 +655,7 @@ def _progress_bar(cfg: Config, variant_name: str, start: int, end: int, full_tru
 def _update(run: _Run, cfg: Config, batch: dict, step: int,
             total: int) -> tuple[dict, float, float | None, torch.Tensor, float | None]:
     """Update `step` of `total` on `batch`: the scheduled learning rate, the forward (Stage 0: at the scheduled
-    OA mask width; bf16 autocast on GPU), backward, gradient clipping, the AdamW step (none when the loss has
+    OA mask width; bf16 autocast on GPU, and on CPU with `cpu_bf16`), backward, gradient clipping, the AdamW step (none when the loss has
     no gradient) and the EMA. Returns (losses, lr, mask width or None, grad norm, EMA decay or None)."""
     from .losses import mask_width
 
@@ -664,7 +664,7 @@ def _update(run: _Run, cfg: Config, batch: dict, step: int,
         g["lr"] = lr
     mw = mask_width(cfg, step, total) if cfg.stage == 0 else None
     autocast = (torch.autocast("cuda", dtype=torch.bfloat16) if run.d.device.type == "cuda"
-                else contextlib.nullcontext())
+                else torch.autocast("cpu", dtype=torch.bfloat16) if cfg.cpu_bf16 else contextlib.nullcontext())
     with autocast:
         _, losses = run.model(batch, step=step, total_steps=total, mask_width=mw)
     loss = losses["total"]

@@ -193,8 +193,12 @@ class Trunk(nn.Module):
         if attn_mask.shape != (B, L, L) or attn_mask.dtype != torch.bool:
             raise ValueError(f"trunk: 'attn_mask' must be bool (B, L, L) = {(B, L, L)}, got "
                              f"{attn_mask.dtype} {tuple(attn_mask.shape)}")
+        # the fill is the most negative value of the dtype attention computes in: under bf16 autocast (GPU, or CPU with
+        # cfg.cpu_bf16) float32's min would round to -inf there and turn a fully masked row (padding) into NaN
+        dev = x.device.type
+        fill_dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
         mask = torch.zeros(B, 1, L, L, dtype=x.dtype, device=x.device).masked_fill_(~attn_mask[:, None],
-                                                                                     torch.finfo(x.dtype).min)
+                                                                                     torch.finfo(fill_dtype).min)
         cos, sin = rope(position_ids, self.inv_freq, x.dtype)
         key_keep = reset = None
         if slot_mask is not None and slot_mask.any():

@@ -199,6 +199,28 @@ def test_stage2_full_trunk_route_trains_the_trunk_without_lora(ds, chain, tmp_pa
     assert meta["lora"] is None and "trunk" in meta["trainable_groups"]
 
 
+@pytest.mark.parametrize("bf16", [False, True])
+def test_cpu_bf16_autocasts_the_training_forward_and_keeps_fp32_weights(ds, chain, tmp_path, bf16):
+    """cpu_bf16: the trunk's matmuls run in bf16 on the CPU (as the paper trains, App. G), the optimiser's weights
+    and the saved train state stay fp32, and the losses stay finite; off (the default), every matmul is fp32."""
+    seen = []
+
+    def build(c):
+        m = OAWAM(c)
+        lin = next(mod for mod in m.trunk.modules() if isinstance(mod, torch.nn.Linear))
+        lin.register_forward_hook(lambda mod, inp, out: seen.append(out.dtype))
+        return m
+
+    cfg = get_config("debug", stage=2, cpu_bf16=bf16)
+    out = train(cfg, steps=2, out_dir=tmp_path / "b", init=chain[1], dataset=ds, half=False, progress=False,
+                model_fn=build)
+    assert set(seen) == ({torch.bfloat16} if bf16 else {torch.float32})
+    state = ckpt.load_train_state(out)["model"]
+    assert {v.dtype for v in state.values() if v.is_floating_point()} == {torch.float32}
+    assert all(math.isfinite(float(r["loss"])) for r in read_log(out))
+    assert ckpt.read_meta(out)["config"]["cpu_bf16"] is bf16
+
+
 # ---- schedules ---------------------------------------------------------------------------------------
 def test_lr_schedule_warmup_then_cosine_to_min():
     total, peak, wf, mf = 105, 2e-3, 0.05, 0.1

@@ -32,6 +32,14 @@ REGEN = "Stage-II updates, the family retrained on today's demos (checkpoints/re
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
+def _sampler_axis(checkpoint: Path, scale: float) -> str:
+    """The `axis` of a checkpoint's rows from A^0 ~ N(0, scale^2 I): 'none' where that is the checkpoint's own
+    sampler (meta.json config.flow_noise), else the study tag `oawam eval --noise-pct` writes (noise0, noise100)."""
+    meta = checkpoint / "meta.json"
+    own = json.loads(meta.read_text())["config"].get("flow_noise", 1.0) if meta.is_file() else None
+    return "none" if own is not None and abs(float(own) - scale) < 1e-9 else f"noise{round(100 * scale)}"
+
+
 V0_PAPER = "V0, Euler from A^0 ~ N(0, I) (the paper's)"
 # (panel, curve, x, row file, checkpoint folder whose weights the rows must carry[, row axis, default "none"])
 POINTS = [
@@ -78,13 +86,36 @@ for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-p
         _upd = _LITE.steps[2] * _k
         _file = R / (f"regen/eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
                      else f"learning_curve/regen/eval_{_v}_{_upd}upd_libero_object.csv")
-        POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd, _file, C / "regen" / f"lite_{run_name(_v, 2, _k)}"))
+        _ck = C / "regen" / f"lite_{run_name(_v, 2, _k)}"
+        POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd, _file, _ck, _sampler_axis(_ck, 1.0)))
 # the regen V0 with the two inference studies of the sampler (rows with axis noise0 / noise50)
 for _axis, _curve in (("noise0", NOISE0), ("noise50", NOISE50)):
     for _k in range(1, _LITE.stage2_cycles + 1):
         _upd = _LITE.steps[2] * _k
         POINTS.append((REGEN, _curve, _upd, R / f"learning_curve/regen/eval_V0_{_axis}_{_upd}upd_libero_object.csv",
                        C / "regen" / f"lite_{run_name('V0', 2, _k)}", _axis))
+
+
+# the regen variants' cycles, from each sampler (rows in learning_curve/regen/eval_<v>_noise<K>_<updates>upd_...;
+# their axis is 'none' where the sampler is the checkpoint's own: the cycles trained since the preset took A^0 = 0
+# record flow_noise 0)
+for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
+    for _k in range(1, _LITE.stage2_cycles + 1):
+        _upd = _LITE.steps[2] * _k
+        _ck = C / "regen" / f"lite_{run_name(_v, 2, _k)}"
+        for _scale, _from in ((0.0, "A^0 = 0"), (1.0, "N(0, I)")):
+            POINTS.append((REGEN, f"{_v}, from {_from}", _upd,
+                           R / f"learning_curve/regen/eval_{_v}_noise{round(100 * _scale)}_{_upd}upd_libero_object.csv",
+                           _ck, _sampler_axis(_ck, _scale)))
+# the V0 chain trained again with bf16 autocast (`--set cpu_bf16=true`, checkpoints/bf16; docs/training.md, "bf16
+# autocast on the CPU"), on the regen demos: its points go beside the regen V0's
+for _k in range(1, _LITE.stage2_cycles + 1):
+    _upd = _LITE.steps[2] * _k
+    _ck = C / "bf16" / f"lite_{run_name('V0', 2, _k)}"
+    for _scale, _from in ((0.0, "A^0 = 0"), (1.0, "N(0, I)")):
+        POINTS.append((REGEN, f"V0 trained in bf16, from {_from}", _upd,
+                       R / f"learning_curve/bf16/eval_V0_noise{round(100 * _scale)}_{_upd}upd_libero_object.csv",
+                       _ck, _sampler_axis(_ck, _scale)))
 for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",

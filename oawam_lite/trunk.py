@@ -194,7 +194,8 @@ class Trunk(nn.Module):
             raise ValueError(f"trunk: 'attn_mask' must be bool (B, L, L) = {(B, L, L)}, got "
                              f"{attn_mask.dtype} {tuple(attn_mask.shape)}")
         # the fill is the most negative value of the dtype attention computes in: under bf16 autocast (GPU, or CPU with
-        # cfg.cpu_bf16) float32's min would round to -inf there and turn a fully masked row (padding) into NaN
+        # cfg.cpu_bf16) float32's min rounds to -inf there, and a fully masked row (padding) then comes out as zeros
+        # instead of the uniform average over its keys that the fp32 path gives
         dev = x.device.type
         fill_dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else x.dtype
         mask = torch.zeros(B, 1, L, L, dtype=x.dtype, device=x.device).masked_fill_(~attn_mask[:, None],

@@ -95,27 +95,27 @@ for _axis, _curve in (("noise0", NOISE0), ("noise50", NOISE50)):
         POINTS.append((REGEN, _curve, _upd, R / f"learning_curve/regen/eval_V0_{_axis}_{_upd}upd_libero_object.csv",
                        C / "regen" / f"lite_{run_name('V0', 2, _k)}", _axis))
 
+def _sampler_points(curve: str, variant: str, checkpoints: Path, rows: Path) -> list[tuple]:
+    """REGEN-panel points of `variant`'s cycles in `checkpoints`, from each sampler: the rows of cycle k in
+    `rows`/eval_<variant>_noise<K>_<updates>upd_libero_object.csv, their axis 'none' where the sampler is the
+    checkpoint's own (`_sampler_axis`)."""
+    out = []
+    for k in range(1, _LITE.stage2_cycles + 1):
+        upd = _LITE.steps[2] * k
+        ck = checkpoints / f"lite_{run_name(variant, 2, k)}"
+        for scale, origin in ((0.0, "A^0 = 0"), (1.0, "N(0, I)")):
+            pct = round(100 * scale)
+            out.append((REGEN, f"{curve}, from {origin}", upd,
+                        rows / f"eval_{variant}_noise{pct}_{upd}upd_libero_object.csv", ck, _sampler_axis(ck, scale)))
+    return out
 
-# the regen variants' cycles, from each sampler (rows in learning_curve/regen/eval_<v>_noise<K>_<updates>upd_...;
-# their axis is 'none' where the sampler is the checkpoint's own: the cycles trained since the preset took A^0 = 0
-# record flow_noise 0)
+
+# the regen variants' cycles, from each sampler (the cycles trained since the preset took A^0 = 0 record flow_noise 0)
 for _v in ("holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-pool"):
-    for _k in range(1, _LITE.stage2_cycles + 1):
-        _upd = _LITE.steps[2] * _k
-        _ck = C / "regen" / f"lite_{run_name(_v, 2, _k)}"
-        for _scale, _from in ((0.0, "A^0 = 0"), (1.0, "N(0, I)")):
-            POINTS.append((REGEN, f"{_v}, from {_from}", _upd,
-                           R / f"learning_curve/regen/eval_{_v}_noise{round(100 * _scale)}_{_upd}upd_libero_object.csv",
-                           _ck, _sampler_axis(_ck, _scale)))
+    POINTS += _sampler_points(_v, _v, C / "regen", R / "learning_curve/regen")
 # the V0 chain trained again with bf16 autocast (`--set cpu_bf16=true`, checkpoints/bf16; docs/training.md, "bf16
 # autocast on the CPU"), on the regen demos: its points go beside the regen V0's
-for _k in range(1, _LITE.stage2_cycles + 1):
-    _upd = _LITE.steps[2] * _k
-    _ck = C / "bf16" / f"lite_{run_name('V0', 2, _k)}"
-    for _scale, _from in ((0.0, "A^0 = 0"), (1.0, "N(0, I)")):
-        POINTS.append((REGEN, f"V0 trained in bf16, from {_from}", _upd,
-                       R / f"learning_curve/bf16/eval_V0_noise{round(100 * _scale)}_{_upd}upd_libero_object.csv",
-                       _ck, _sampler_axis(_ck, _scale)))
+POINTS += _sampler_points("V0 trained in bf16", "V0", C / "bf16", R / "learning_curve/bf16")
 for _upd, _cyc in ((2000, ""), (4000, "_x2")):
     POINTS += [
         (DEMOS, f"V0 after {_upd} updates", 10, R / f"learning_curve/eval_V0_demos10_{_upd}upd_libero_object.csv",

@@ -113,6 +113,29 @@ def test_close_door_pushes_the_microwave_door_shut():
 
 
 @pytest.mark.sim
+def test_only_the_microwaves_roofed_region_has_a_side_opening():
+    """libero_10 9: the heating region sits under the microwave's roof with one open side, so the expert puts the
+    mug in from that side; the microwave's top and the table's regions have no roof over them and give None."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import ScriptedExpert
+
+    env = LiberoEnv("libero_10", 9, get_config("debug"), cameras=False)
+    try:
+        env.reset(seed=10_000)
+        ex = ScriptedExpert(env)
+        side = ex._side_opening("microwave_1_heating_region")
+        assert side is not None
+        assert np.isclose(np.linalg.norm(side["out"]), 1.0) and abs(float(side["out"] @ side["lat"])) < 1e-9
+        assert side["floor"] < side["centre"][2] < side["roof"]
+        assert side["lat_lo"] < float(side["centre"][:2] @ side["lat"]) < side["lat_hi"]
+        for site in env.raw.object_sites_dict:
+            if site != "microwave_1_heating_region":
+                assert ex._side_opening(site) is None, site
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
 def test_timeout_names_the_phase_and_the_unmet_goal():
     from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.sim.expert import run_episode

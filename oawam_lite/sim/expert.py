@@ -814,12 +814,13 @@ class ScriptedExpert:
                 a = m.body_parentid[a]
             if not moving and not (b == root and m.body_jntnum[b] > 0 and m.jnt_type[m.body_jntadr[b]] != 0):
                 static.add(b)
-        boxes = [(np.array(d.geom_xpos[g]), d.geom_xmat[g].reshape(3, 3).copy(), np.array(m.geom_size[g]))
-                 for g in collision_geoms(m, static) if m.geom_type[g] == 6]  # mjGEOM_BOX
-        if not boxes:
+        box_geoms = [g for g in collision_geoms(m, static) if m.geom_type[g] == 6]  # mjGEOM_BOX
+        if not box_geoms:
             return None
+        boxes = [(np.array(d.geom_xpos[g]), d.geom_xmat[g].reshape(3, 3).copy(), np.array(m.geom_size[g]))
+                 for g in box_geoms]
+        pts = [_geom_points(m, d, g) for g in box_geoms]
         c, half = site_box(env, site, self.p.site_sizes)
-        pts = [_geom_points(m, d, g) for g in collision_geoms(m, static) if m.geom_type[g] == 6]
 
         def inside_xy(q, pp):  # q (2,) within the xy hull box of points pp (a box's footprint, world-aligned bound)
             return np.all(q > pp[:, :2].min(0)) and np.all(q < pp[:, :2].max(0))

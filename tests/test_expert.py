@@ -136,6 +136,22 @@ def test_only_the_microwaves_roofed_region_has_a_side_opening():
 
 
 @pytest.mark.sim
+def test_mug_goes_into_the_microwave_through_its_side_and_the_door_is_shut():
+    """libero_10 9 end to end: the door is pushed further open, the mug carried in through the open side under the
+    roof (a top-down hand would set it on the roof), then the door pushed shut: LIBERO's success check holds."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import run_episode
+
+    env = LiberoEnv("libero_10", 9, get_config("debug"), cameras=False)
+    try:
+        out = run_episode(env, seed=10_000)
+        assert out["success"], out["reason"]
+        assert out["steps"] < 500, out["steps"]
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
 def test_timeout_names_the_phase_and_the_unmet_goal():
     from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.sim.expert import run_episode

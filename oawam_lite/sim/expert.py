@@ -55,11 +55,13 @@ class ExpertParams:
     # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
     # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
     push_flat: bool = False
-    # put things "in" a roofed region through its open side (`insert_side`: libero_10 9, the microwave): off, because it
-    # does not work yet (seed 10000, 0/2 traces, 2026-12-21): the mug is lifted by its handle and carried to the
-    # opening, but the open door (-1.31 rad, leaning into the approach) and the front strip leave the 20 cm-wide hand a
-    # ~1 cm corridor; the hand pushes the door and stalls before the mug is over the microwave's floor
-    side_insert: bool = False
+    # put things "in" a roofed region through its open side (`insert_side`: libero_10 9, the microwave). It did not
+    # work before `widen_door` (seed 10000, 0/2 traces, 2026-12-21: the open door at -1.31 rad leant into the approach
+    # and left the 20 cm-long hand a ~1 cm corridor); with the door pushed open to -1.84 rad first, 10/10 on seeds
+    # 10000-10009 (state-only traces, 2026-12-22). Regions without a roof (baskets, plates, drawers) are not affected
+    side_insert: bool = True
+    # before a side insertion, push the region owner's door (if it has one) further open (`widen_door`)
+    widen_door: bool = True
     # where a region's extent comes from: "libero" reads LIBERO's own region sizes (`object_sites_dict[site].size`,
     # what its success check reads), with cameras or not. "model" reads MuJoCo's site_size, which robosuite shrinks
     # to 1e-8 in every env with segmentation cameras (robot_env.py: "a hacky way to prevent them from being rendered
@@ -795,7 +797,8 @@ class ScriptedExpert:
         along the region box's four horizontal axes: the open side is the one none of them hits the owner's static
         boxes through. Returns dict(out: unit xy out of the opening, lat: unit xy along it, face: depth -p.out of the
         roof's front edge, floor: the highest owner top under the region, roof: the lowest owner bottom above it,
-        lat_lo/lat_hi: the free lateral interval at mid height, centre: the region's centre (3,)). Drawers and
+        lat_lo/lat_hi: the free lateral interval at mid height, centre: the region's centre (3,), owner: the fixture or
+        object whose region it is). Drawers and
         regions without a roof (baskets, plates, a cabinet's top) give None."""
         if self._drawer(site) is not None:
             return None
@@ -864,7 +867,7 @@ class ScriptedExpert:
         lat_lo, lat_hi = -hit(mid, -np.r_[lat, 0.0]), hit(mid, np.r_[lat, 0.0])
         lat_lo, lat_hi = float(c[:2] @ lat + max(lat_lo, -1.0)), float(c[:2] @ lat + min(lat_hi, 1.0))
         return dict(out=out, lat=lat, face=face, floor=float(floor), roof=float(roof), lat_lo=lat_lo, lat_hi=lat_hi,
-                    centre=c)
+                    centre=c, owner=owner)
 
     def _body_pos(self, obj: str) -> np.ndarray:
         """The object's body position: what LIBERO's In and On checks read."""
@@ -872,12 +875,15 @@ class ScriptedExpert:
 
     def insert_side(self, obj: str, target: str, side: dict) -> Iterator[np.ndarray]:
         """Put `obj` "in" a roofed region through its open side (`_side_opening`: a microwave). A top-down hand does
-        not fit under the roof, so the object is gripped by the narrow part furthest out towards the opening (a mug's
+        not fit under the roof, so first the owner's door, if it has one, is pushed further open (`widen_door`:
+        the microwave's leans into the way at its initial angle); the object is gripped by the narrow part furthest out towards the opening (a mug's
         handle), carried in front of the opening with its bottom 2 cm above the region's floor, slid in as deep as the
         hand allows with the hand's body outside the roof's front edge, set down and released; then, hand down and
         tilted (`_pushing_hand`), its near side is pushed in until all of it is 1 cm behind the opening's front (a
         door must close in front of it) and its body position 1.5 cm inside the region."""
         p, env = self.p, self.env
+        if p.widen_door and self._door(side["owner"]) is not None:
+            yield from self.widen_door(side["owner"])
         out, lat = side["out"], side["lat"]
         depth = lambda q: -(np.asarray(q)[..., :2] @ out)  # noqa: E731 (into the opening)
         latc = lambda q: np.asarray(q)[..., :2] @ lat  # noqa: E731
@@ -1080,18 +1086,41 @@ class ScriptedExpert:
             self.failed_reason = f"could not close {site} (qpos {d.qpos[m.jnt_qposadr[j]]:.3f})"
 
     def close_door(self, name: str, max_steps: int = 160) -> Iterator[np.ndarray]:
-        """Push `name`'s door shut about its hinge with the closed fingers, hand pointing down.
-
-        Closed loop: each step the contact is the door's point 70% of its length from the hinge, on the face the
-        closing rotation moves away from (the door's points rotate as the door turns); the grip site aims 2.5 cm
-        past that face along the closing tangent, at the door's mid height, so the hand follows the arc as the door
-        turns. A hand that loses the door (5 cm along it off the contact, or 4 cm past its face) goes back round to the approach point.
-        Ends when LIBERO's (Close) holds."""
-        m, d = self.env.sim.model._model, self.env.sim.data._data
+        """Push `name`'s door shut about its hinge (`_swing_door`) until LIBERO's (Close) holds."""
         if self._closed(name):
             return
-        j, sign = self._door(name)
         self.phase = f"close {name}"
+        yield from self._swing_door(name, closing=True, done=lambda: self._closed(name), max_steps=max_steps)
+        if not self._closed(name):
+            m, d = self.env.sim.model._model, self.env.sim.data._data
+            self.failed_reason = f"could not close {name} (qpos {d.qpos[m.jnt_qposadr[self._door(name)[0]]]:.3f})"
+
+    def widen_door(self, name: str, margin: float = 0.25, max_steps: int = 120) -> Iterator[np.ndarray]:
+        """Push `name`'s door further open (`_swing_door`), to `margin` rad short of its hinge's open limit (the
+        microwave: -1.31 -> -1.84 of -2.09 rad), so that the door no longer leans into the way to the opening (nothing to
+        do if it is open that far already). A door that does not get there is not a failure of the task: the
+        insertion is still tried."""
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        j, sign = self._door(name)
+        lo, hi = m.jnt_range[j]
+        target = lo + margin if sign > 0 else hi - margin  # opening lowers qpos where closing raises it
+        wide = lambda: sign * (d.qpos[m.jnt_qposadr[j]] - target) <= 0  # noqa: E731
+        if wide():
+            return
+        self.phase = f"open {name} wider"
+        yield from self._swing_door(name, closing=False, done=wide, max_steps=max_steps)
+
+    def _swing_door(self, name: str, closing: bool, done, max_steps: int) -> Iterator[np.ndarray]:
+        """Turn `name`'s door about its hinge with the closed fingers, hand pointing down, shut (`closing`) or open.
+
+        Closed loop: each step the contact is the door's point 70% of its length from the hinge, on the face the
+        rotation moves away from (the door's points rotate as the door turns); the grip site aims 2.5 cm past that
+        face along the rotation's tangent, at the door's mid height, so the hand follows the arc as the door turns.
+        A hand that loses the door (5 cm along it off the contact, or 4 cm past its face) goes back round to the
+        approach point, at most twice. Ends when `done()` holds, then backs off and lifts the hand."""
+        m, d = self.env.sim.model._model, self.env.sim.data._data
+        j, sign = self._door(name)
+        turn = sign if closing else -sign
         b = m.jnt_bodyid[j]
         geoms = collision_geoms(m, {b}) or [g for g in range(m.ngeom) if m.geom_bodyid[g] == b]
         axis = d.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
@@ -1104,8 +1133,8 @@ class ScriptedExpert:
             far = rel[np.argmax(np.linalg.norm(rel, axis=1))]
             length = float(np.linalg.norm(far))
             u = far / max(length, 1e-9)  # hinge -> the door's far edge
-            t = sign * np.sign(axis[2]) * np.array([-u[1], u[0]])  # the far edge's direction of travel when closing
-            back = float(np.min(rel @ t))  # the face the closing rotation moves away from
+            t = turn * np.sign(axis[2]) * np.array([-u[1], u[0]])  # the far edge's direction of travel
+            back = float(np.min(rel @ t))  # the face the rotation moves away from
             z = float((pts[:, 2].min() + pts[:, 2].max()) / 2)
             return h, u, t, length, back, z
 
@@ -1118,7 +1147,7 @@ class ScriptedExpert:
         yield from self.travel(approach, yaw, CLOSE)
         resets = 0
         for _ in range(max_steps):
-            if self._closed(name):
+            if done():
                 break
             h, u, t, length, back, z = frame()
             face = h[:2] + u * 0.7 * length + t * back
@@ -1135,8 +1164,6 @@ class ScriptedExpert:
             yield self._action(self.ee(), None, CLOSE, 0.3)
         yield from self.move(np.r_[self.ee()[:2] - t * 0.06, self.ee()[2]], None, CLOSE, max_steps=20)
         yield from self.move(self.ee() + np.r_[0, 0, 0.1], None, OPEN, max_steps=20)
-        if not self._closed(name):
-            self.failed_reason = f"could not close {name} (qpos {d.qpos[m.jnt_qposadr[j]]:.3f})"
 
     # ------------------------------------------------------------ pushing
     def pushable(self, obj: str, target: str, pred: str) -> bool:

@@ -243,3 +243,17 @@ def test_demo_file_of_another_expert_site_sizes_is_refused(tmp_path):
             assert path.exists()
         else:
             _check_site_sizes(path)
+
+
+def test_demo_step_cap_never_cuts_below_the_suites_evaluation_limit():
+    """A demo may take as long as the suite's evaluation allows (libero_10's expert episodes take 320-440 steps, past
+    the lite preset's 400), and the suites whose limit is below the preset's cap keep the cap their demos were made
+    with (libero_object's shipped demo set does not change)."""
+    from oawam_lite.config import SUITE_MAX_STEPS
+    from oawam_lite.sim.demos import demo_step_cap
+
+    cfg = get_config("lite")
+    for suite, limit in SUITE_MAX_STEPS.items():
+        assert demo_step_cap(cfg, suite) >= limit, suite
+    assert demo_step_cap(cfg, "libero_10") == 520
+    assert demo_step_cap(cfg, "libero_object") == cfg.demo_max_steps == 400

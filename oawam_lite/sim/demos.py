@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import Config
+from ..config import SUITE_MAX_STEPS, Config
 from ..data import DatasetError, merge_demo_files, num_demos, read_demo, write_demo_file
 from .env import LiberoEnv, resolve_task, task_names
 from .expert import ExpertParams, run_episode
@@ -70,6 +70,14 @@ class Recorder:
                     attrs=dict(attrs, object_names=self.names, seg_names=list(self.env.seg_names)))
 
 
+def demo_step_cap(cfg: Config, suite: str) -> int:
+    """Steps a demonstration may take before the expert's episode counts as failed: the preset's `demo_max_steps`,
+    raised to the suite's evaluation limit where that is longer (libero_10: 520, where the expert's episodes take
+    320-440 steps and the lite preset's 400 refused most of them; libero_object, libero_goal and libero_spatial keep
+    400, so their demo sets do not change)."""
+    return max(cfg.demo_max_steps, SUITE_MAX_STEPS.get(suite, 0))
+
+
 def file_attributes(env: LiberoEnv, cfg: Config) -> dict:
     """`data` attributes as LIBERO writes them (env_args, problem_info, bddl...) plus the kit's own."""
     raw = env._env
@@ -85,6 +93,7 @@ def file_attributes(env: LiberoEnv, cfg: Config) -> dict:
         suite=env.suite, task_name=env.task_name, task_id=env.task_id, instruction=env.instruction,
         preset=cfg.name, camera_size=env.camera_size, fast_render=env.fast_render,
         expert_site_sizes=ExpertParams().site_sizes,  # how the expert read region extents (expert.ExpertParams)
+        demo_step_cap=demo_step_cap(cfg, env.suite),  # an expert episode longer than this was not kept
     )
 
 
@@ -192,7 +201,7 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
             s = episode_seed(seed, tid, k)
             k += 1
             rec = Recorder(env)
-            r = run_episode(env, seed=s, max_steps=cfg.demo_max_steps, record=rec, noise=cfg.demo_noise)
+            r = run_episode(env, seed=s, max_steps=demo_step_cap(cfg, suite), record=rec, noise=cfg.demo_noise)
             if not r["success"] or not rec.rows["actions"]:
                 failures += 1
                 fails_here += 1

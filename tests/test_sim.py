@@ -246,9 +246,9 @@ def test_demo_file_of_another_expert_site_sizes_is_refused(tmp_path):
 
 
 def test_demo_step_cap_never_cuts_below_the_suites_evaluation_limit():
-    """A demo may take as long as the suite's evaluation allows (libero_10's expert episodes take 320-440 steps, past
-    the lite preset's 400), and the suites whose limit is below the preset's cap keep the cap their demos were made
-    with (libero_object's shipped demo set does not change)."""
+    """A demo may take as long as the suite's evaluation allows (libero_10's expert episodes reach 400 steps and more,
+    past the lite preset's cap), and the suites whose limit is below the preset's cap keep the cap their demos were
+    made with (libero_object's shipped demo set does not change)."""
     from oawam_lite.config import SUITE_MAX_STEPS
     from oawam_lite.sim.demos import demo_step_cap
 

@@ -72,9 +72,9 @@ class Recorder:
 
 def demo_step_cap(cfg: Config, suite: str) -> int:
     """Steps a demonstration may take before the expert's episode counts as failed: the preset's `demo_max_steps`,
-    raised to the suite's evaluation limit where that is longer (libero_10: 520, where the expert's episodes take
-    320-440 steps and the lite preset's 400 refused most of them; libero_object, libero_goal and libero_spatial keep
-    400, so their demo sets do not change)."""
+    raised to the suite's evaluation limit where that is longer (libero_10: 520, where the expert's successful
+    episodes reach 400 and more: task 9 up to 408 steps with the preset's DART noise, refused at 400;
+    libero_object, libero_goal and libero_spatial keep 400, so their demo sets do not change)."""
     return max(cfg.demo_max_steps, SUITE_MAX_STEPS.get(suite, 0))
 
 

@@ -548,6 +548,13 @@ class ScriptedExpert:
                 plan.append(("unsupported", *g))
         return plan + closes  # close last: the goal may list it first (libero_10 3) but something goes inside first
 
+    def _site_owner(self, site: str):
+        """(name, LIBERO object) of the fixture or object whose region `site` is (its name starts with the owner's,
+        fixtures looked up first), or (None, None)."""
+        raw = self.env.raw
+        owner = next((o for o in list(raw.fixtures_dict) + list(raw.objects_dict) if site.startswith(o)), None)
+        return owner, (raw.fixtures_dict.get(owner) or raw.objects_dict.get(owner)) if owner is not None else None
+
     def _drawer(self, site: str):
         """(slide joint id, opening direction (3,), open qpos threshold) of the drawer holding `site`, or None."""
         m = self.env.sim.model._model
@@ -559,9 +566,7 @@ class ScriptedExpert:
             return None
         j = m.body_jntadr[b]
         axis = self.env.sim.data.xmat[b].reshape(3, 3) @ m.jnt_axis[j]
-        raw = self.env.raw
-        owner = next((o for o in list(raw.fixtures_dict) + list(raw.objects_dict) if site.startswith(o)), None)
-        obj = raw.fixtures_dict.get(owner) or raw.objects_dict.get(owner)
+        _, obj = self._site_owner(site)
         opens = getattr(obj, "object_properties", {}).get("articulation", {}).get("default_open_ranges", [-0.16, -0.14])
         sign = -1.0 if max(opens) <= 0 else 1.0  # LIBERO's cabinets open towards negative qpos
         return int(j), sign * axis, float(max(opens) if sign < 0 else min(opens))
@@ -805,10 +810,10 @@ class ScriptedExpert:
         env, m, d = self.env, self.env.sim.model._model, self.env.sim.data._data
         if site not in env.raw.object_sites_dict:
             return None
-        owner = next((o for o in list(env.raw.fixtures_dict) + list(env.raw.objects_dict) if site.startswith(o)), None)
+        owner, obj = self._site_owner(site)
         if owner is None:
             return None
-        root = m.body((env.raw.fixtures_dict.get(owner) or env.raw.objects_dict.get(owner)).root_body).id
+        root = m.body(obj.root_body).id
         static = set()
         for b in body_subtree(m, root):
             a, moving = b, False

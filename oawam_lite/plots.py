@@ -10,6 +10,7 @@ are given, or on new pyplot axes (backend chosen by the environment / MPLBACKEND
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -222,9 +223,14 @@ def plot_learning_curves(panels: dict[str, dict[str, list[tuple[float, pd.DataFr
     point's rows with its 95% Wilson interval. Writes the PNG at `path`; returns the points drawn (panel, curve, x,
     k, n, pct, lo, hi) so that a reader (and a test) sees the numbers behind each marker."""
     rows = []
-    fig = _figure(figsize=(5 * len(panels), 4.4))
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
-    for ax, (xlabel, curves) in zip(axes, panels.items(), strict=True):
+    ncols = min(2, len(panels))  # two panels a row, each with its legend below it: room for long curve labels
+    nrows = -(-len(panels) // ncols)
+    fig = _figure(figsize=(6.5 * ncols, 5.4 * nrows))
+    grid = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=dict(hspace=0.75, wspace=0.25))
+    axes = list(grid.flat)
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    for ax, (xlabel, curves) in zip(axes, panels.items(), strict=False):
         labels = []  # (x, pct, text, colour): placed after all curves, apart where two points share an x
         for label, points in curves.items():
             pts = sorted((float(x), rate_of(df)) for x, df in points)
@@ -240,21 +246,25 @@ def plot_learning_curves(panels: dict[str, dict[str, list[tuple[float, pd.DataFr
                 labels.append((x, r.pct, f"{r.k}/{r.n}", line[0].get_color()))
                 rows.append(dict(panel=xlabel, curve=label, x=x, k=r.k, n=r.n, pct=round(r.pct, 1),
                                  lo=round(100 * r.lo, 1), hi=round(100 * r.hi, 1)))
-        for x in sorted({lab[0] for lab in labels}):  # labels of one x: at least 6 points of % apart, in order
+        top = 100.0
+        for x in sorted({lab[0] for lab in labels}):  # labels of one x: at least 5 points of % apart, in order
             at_x = sorted((lab for lab in labels if lab[0] == x), key=lambda lab: lab[1])
             ys = [lab[1] for lab in at_x]
             for i in range(1, len(ys)):
-                ys[i] = max(ys[i], ys[i - 1] + 6)
+                ys[i] = max(ys[i], ys[i - 1] + 5)
+            top = max(top, ys[-1] + 4)
             for (_, _, text, colour), y in zip(at_x, ys, strict=True):
-                ax.annotate(text, (x, y), textcoords="offset points", xytext=(5, -3), fontsize=7, color=colour)
-        ax.set_xlabel(xlabel)
+                ax.annotate(text, (x, y), textcoords="offset points", xytext=(6, -3), fontsize=7, color=colour,
+                            annotation_clip=False)
+        wrapped = textwrap.fill(xlabel, 70)
+        ax.set_xlabel(wrapped)
         ax.set_ylabel("closed-loop success (%)")
-        ax.set_ylim(0, 100)
+        ax.set_ylim(0, top)  # above 100 only where stacked labels need the room
         ax.margins(x=0.1)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
-    fig.suptitle("Closed-loop learning curves of the lite policies (95% Wilson intervals)", fontsize=10)
-    fig.tight_layout()
+        ax.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.1 - 0.05 * (wrapped.count("\n") + 1)),
+                  frameon=False)  # below the x label, however many lines it wraps to
+    fig.suptitle("Closed-loop learning curves of the lite policies (95% Wilson intervals)", fontsize=11, y=0.93)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     return pd.DataFrame(rows)

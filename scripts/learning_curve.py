@@ -1,9 +1,10 @@
 """The learning curves of docs/training.md from the saved rollout rows: closed-loop success of the lite V0 against
 Stage-II updates (the preset's chain, 20 demos per task; V0 and every other variant whose rows exist), the same
-for the family retrained on today's demos (`data/checkpoints/regen/`, a third panel once it has rows), and
-against the demos per task (10, 20, 50; after one and after two Stage-II cycles, 2000 and 4000 updates). Every
-point is the 100 episodes of LIBERO's init states 0-9 of the 10 libero_object tasks, read from the row file named below and checked against the checkpoint's weights sha256; a point whose file is not
-there yet is left out and said so.
+for the family retrained on today's demos (`data/checkpoints/regen/`: two panels, the action head's Euler started
+from A^0 = 0 and from A^0 ~ N(0, s^2 I)), and against the demos per task (10, 20, 50; after one and after two
+Stage-II cycles, 2000 and 4000 updates). Every point is the 100 episodes of LIBERO's init states 0-9 of the 10
+libero_object tasks, read from the row file named below and checked against the checkpoint's weights sha256; a
+point whose file is not there yet is left out and said so.
 
 Run: `.venv/bin/python scripts/learning_curve.py [--out docs/plots/learning_curve.png]`.
 """
@@ -28,7 +29,8 @@ R = REPO / "data" / "results"
 C = REPO / "data" / "checkpoints"
 UPDATES = "Stage-II updates (20 demos per task)"
 DEMOS = "demos per task"
-REGEN = "Stage-II updates, the family retrained on today's demos (checkpoints/regen)"
+REGEN = "Stage-II updates: the family retrained on today's demos (checkpoints/regen), Euler from A^0 ~ N(0, s^2 I)"
+REGEN0 = "Stage-II updates: the family retrained on today's demos (checkpoints/regen), Euler from A^0 = 0"
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
@@ -89,23 +91,23 @@ for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-p
         _ck = C / "regen" / f"lite_{run_name(_v, 2, _k)}"
         POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd, _file, _ck, _sampler_axis(_ck, 1.0)))
 # the regen V0 with the two inference studies of the sampler (rows with axis noise0 / noise50)
-for _axis, _curve in (("noise0", NOISE0), ("noise50", NOISE50)):
+for _axis, _curve, _panel in (("noise0", NOISE0, REGEN0), ("noise50", NOISE50, REGEN)):
     for _k in range(1, _LITE.stage2_cycles + 1):
         _upd = _LITE.steps[2] * _k
-        POINTS.append((REGEN, _curve, _upd, R / f"learning_curve/regen/eval_V0_{_axis}_{_upd}upd_libero_object.csv",
+        POINTS.append((_panel, _curve, _upd, R / f"learning_curve/regen/eval_V0_{_axis}_{_upd}upd_libero_object.csv",
                        C / "regen" / f"lite_{run_name('V0', 2, _k)}", _axis))
 
 def _sampler_points(curve: str, variant: str, checkpoints: Path, rows: Path) -> list[tuple]:
-    """REGEN-panel points of `variant`'s cycles in `checkpoints`, from each sampler: the rows of cycle k in
-    `rows`/eval_<variant>_noise<K>_<updates>upd_libero_object.csv, their axis 'none' where the sampler is the
-    checkpoint's own (`_sampler_axis`)."""
+    """Regen-panel points of `variant`'s cycles in `checkpoints`, from each sampler (A^0 = 0 in the REGEN0 panel,
+    N(0, I) in REGEN): the rows of cycle k in `rows`/eval_<variant>_noise<K>_<updates>upd_libero_object.csv, their
+    axis 'none' where the sampler is the checkpoint's own (`_sampler_axis`)."""
     out = []
     for k in range(1, _LITE.stage2_cycles + 1):
         upd = _LITE.steps[2] * k
         ck = checkpoints / f"lite_{run_name(variant, 2, k)}"
-        for scale, origin in ((0.0, "A^0 = 0"), (1.0, "N(0, I)")):
+        for scale, origin, panel in ((0.0, "A^0 = 0", REGEN0), (1.0, "N(0, I)", REGEN)):
             pct = round(100 * scale)
-            out.append((REGEN, f"{curve}, from {origin}", upd,
+            out.append((panel, f"{curve}, from {origin}", upd,
                         rows / f"eval_{variant}_noise{pct}_{upd}upd_libero_object.csv", ck, _sampler_axis(ck, scale)))
     return out
 

@@ -1,6 +1,7 @@
 """The scripted expert on real LIBERO tasks: sampled layouts on fixtures, fixture-aware grasps, named failures.
 
-Each simulator test builds one state-only env (no cameras) and runs at most one short episode (~5 s of CPU).
+Each simulator test builds one state-only env (no cameras; libero_10 9's is built once for the three tests that
+read it) and runs at most one short episode (~5 s of CPU).
 """
 
 import numpy as np
@@ -88,67 +89,64 @@ def test_bowl_goes_into_the_bottom_drawer_and_the_drawer_is_pushed_shut():
         env.close()
 
 
+@pytest.fixture(scope="module")
+def microwave_env():
+    """libero_10 9's state-only env, built once for the tests that read it (each resets it to its own seed)."""
+    from oawam_lite.sim.env import LiberoEnv
+
+    env = LiberoEnv("libero_10", 9, get_config("debug"), cameras=False)
+    yield env
+    env.close()
+
+
 @pytest.mark.sim
-def test_close_door_pushes_the_microwave_door_shut():
+def test_close_door_pushes_the_microwave_door_shut(microwave_env):
     """libero_10 9 starts with the microwave door open at -1.3 rad: close_door follows the door round its hinge
     until LIBERO's (Close microwave_1) holds."""
-    from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.sim.expert import ScriptedExpert
 
-    env = LiberoEnv("libero_10", 9, get_config("debug"), cameras=False)
-    try:
-        env.reset(seed=10_000)
-        for _ in range(15):
-            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
-        ex = ScriptedExpert(env)
-        assert not ex._closed("microwave_1")
-        n = 0
-        for a in ex.close_door("microwave_1"):
-            env.step(a)
-            n += 1
-        assert not ex.failed_reason, ex.failed_reason
-        assert ex._closed("microwave_1") and n < 200, n
-    finally:
-        env.close()
+    env = microwave_env
+    env.reset(seed=10_000)
+    for _ in range(15):
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+    ex = ScriptedExpert(env)
+    assert not ex._closed("microwave_1")
+    n = 0
+    for a in ex.close_door("microwave_1"):
+        env.step(a)
+        n += 1
+    assert not ex.failed_reason, ex.failed_reason
+    assert ex._closed("microwave_1") and n < 200, n
 
 
 @pytest.mark.sim
-def test_only_the_microwaves_roofed_region_has_a_side_opening():
+def test_only_the_microwaves_roofed_region_has_a_side_opening(microwave_env):
     """libero_10 9: the heating region sits under the microwave's roof with one open side, so the expert puts the
     mug in from that side; the microwave's top and the table's regions have no roof over them and give None."""
-    from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.sim.expert import ScriptedExpert
 
-    env = LiberoEnv("libero_10", 9, get_config("debug"), cameras=False)
-    try:
-        env.reset(seed=10_000)
-        ex = ScriptedExpert(env)
-        side = ex._side_opening("microwave_1_heating_region")
-        assert side is not None
-        assert np.isclose(np.linalg.norm(side["out"]), 1.0) and abs(float(side["out"] @ side["lat"])) < 1e-9
-        assert side["floor"] < side["centre"][2] < side["roof"]
-        assert side["lat_lo"] < float(side["centre"][:2] @ side["lat"]) < side["lat_hi"]
-        for site in env.raw.object_sites_dict:
-            if site != "microwave_1_heating_region":
-                assert ex._side_opening(site) is None, site
-    finally:
-        env.close()
+    env = microwave_env
+    env.reset(seed=10_000)
+    ex = ScriptedExpert(env)
+    side = ex._side_opening("microwave_1_heating_region")
+    assert side is not None
+    assert np.isclose(np.linalg.norm(side["out"]), 1.0) and abs(float(side["out"] @ side["lat"])) < 1e-9
+    assert side["floor"] < side["centre"][2] < side["roof"]
+    assert side["lat_lo"] < float(side["centre"][:2] @ side["lat"]) < side["lat_hi"]
+    for site in env.raw.object_sites_dict:
+        if site != "microwave_1_heating_region":
+            assert ex._side_opening(site) is None, site
 
 
 @pytest.mark.sim
-def test_mug_goes_into_the_microwave_through_its_side_and_the_door_is_shut():
+def test_mug_goes_into_the_microwave_through_its_side_and_the_door_is_shut(microwave_env):
     """libero_10 9 end to end: the door is pushed further open, the mug carried in through the open side under the
     roof (a top-down hand would set it on the roof), then the door pushed shut: LIBERO's success check holds."""
-    from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.sim.expert import run_episode
 
-    env = LiberoEnv("libero_10", 9, get_config("debug"), cameras=False)
-    try:
-        out = run_episode(env, seed=10_000)
-        assert out["success"], out["reason"]
-        assert out["steps"] < 500, out["steps"]
-    finally:
-        env.close()
+    out = run_episode(microwave_env, seed=10_000)
+    assert out["success"], out["reason"]
+    assert out["steps"] < 500, out["steps"]
 
 
 @pytest.mark.sim

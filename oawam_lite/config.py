@@ -98,7 +98,8 @@ class Config:
     lambda_pose: float = 1.0  # lambda_p inside L_world (the paper leaves it open)
     vq_token_weight: float = 0.04  # CE weight on the VQ id range (1.0 elsewhere)
     compose_ramp_frac: float = 0.3
-    compose_samples: int = 0  # samples of a batch that L_compose's augmented second forward runs on (0 = all)
+    compose_samples: int = 0  # samples of a batch that L_compose's augmented second forward runs on (0 = all;
+    # like batch_size, a count for all ranks together)
     role_until_frac: float = 0.5
     use_world: bool = True  # False = A3 "action only"
     use_compose: bool = True  # False = A4 "no consistency loss"
@@ -106,7 +107,7 @@ class Config:
     stage: int = 2  # 0, 1 or 2: one loop, the stage is a field
     steps: tuple[int, int, int] = (300, 200, 600)  # steps per stage 0, I, II
     stage2_cycles: int = 1  # Stage II as k warm-restarted cycles of steps[2] updates each (oawam_lite.plan)
-    batch_size: int = 16
+    batch_size: int = 16  # the global batch of one update (all torchrun ranks together; each takes 1/N of it)
     lr: tuple[float, float, float] = (1.5e-3, 2e-3, 2e-3)  # peak LR per stage (paper 1.5e-4, 2e-4, 2e-4)
     warmup_frac: float = 0.05
     min_lr_frac: float = 0.1  # cosine decays to this fraction of peak

@@ -154,6 +154,14 @@ def gather_objects(obj: Any, d: Dist) -> list:
     return gathered
 
 
+def rank_share(n: int) -> int:
+    """This process's share of a count given for all ranks together (`cfg.compose_samples`): n / world size under
+    torchrun (train() checks that it divides), n itself in a single process."""
+    import torch.distributed as dist
+
+    return n // dist.get_world_size() if dist.is_available() and dist.is_initialized() else n
+
+
 def barrier(d: Dist) -> None:
     """Wait for every rank (nothing with one process)."""
     if d.world > 1:

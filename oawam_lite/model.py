@@ -23,6 +23,7 @@ import torch.nn as nn
 
 from . import losses as L
 from .config import Config
+from .distributed import rank_share
 from .heads import (
     FlowActionHead,
     RoleAttention,
@@ -194,8 +195,9 @@ class OAWAM(nn.Module):
         if w["compose"] > 0 and fm is not None:
             _need(batch, ("distractor_mask",))
             B = batch["input_ids"].shape[0]
-            k = min(B, cfg.compose_samples) if cfg.compose_samples > 0 else B
-            # the augmented second forward on the first k samples of the batch (all of it when k = B)
+            # the augmented second forward on the first k samples of the batch (all of it when k = B); under
+            # torchrun compose_samples counts all ranks together, like batch_size: this rank's share
+            k = min(B, rank_share(cfg.compose_samples)) if cfg.compose_samples > 0 else B
             sub = {n: (v[:k] if isinstance(v, torch.Tensor) and v.ndim > 0 and v.shape[0] == B else v)
                    for n, v in batch.items()}
             aug, perm = L.distractor_augment(sub)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -161,7 +162,10 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
     base = get_config(preset, **overrides)
     runs = plan(variants, base.stage2_cycles)
     rows = status(base, runs, root)
-    print("[train-all] plan: " + ", ".join(f"{r['run']} ({r['state']})" for r in rows))
+    # under torchrun every rank runs the plan (each update needs them all); rank 0 alone speaks. train() ends on a
+    # barrier, so every rank reads the same finished folders before the next run
+    say = print if int(os.environ.get("RANK", "0")) == 0 else (lambda *a, **k: None)
+    say("[train-all] plan: " + ", ".join(f"{r['run']} ({r['state']})" for r in rows))
     stale = [r for r in rows if r["state"] == "stale"]
     if stale:  # skipping it would chain today's recipe onto an old one; retraining over it would lose it
         lines = "\n".join(f"  {folder(base, q['run'], root)}: {'; '.join(q['drift'][:4])}" for q in stale)
@@ -181,7 +185,7 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
         est = sum(sec_per_step.get(q["stage"], 0.0) * (q["total"] - q["step"])
                   for q in status(base, runs[i:], root) if q["state"] != "done")
         when = f"; time left at the s/update measured so far: {est / 60:.0f} min" if est else ""
-        print(f"[train-all] {i + 1}/{len(runs)} {r.name} from {r.init or 'scratch'}{when}", flush=True)
+        say(f"[train-all] {i + 1}/{len(runs)} {r.name} from {r.init or 'scratch'}{when}", flush=True)
         resume = m is not None and (out / "train_state.pt").is_file()
         with warnings.catch_warnings():
             # the plan starts V1-V3 from V0's Stage 0 and no-world / no-compose / mean-pool from V0's Stage I on
@@ -194,5 +198,5 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
                   if r.stage == 2 and r.variant == "V0" and r.cycle == 1 else ())
         m = _meta(out) or {}
         sec_per_step[r.stage] = float(m.get("s_per_step") or 0.0)
-    print(f"[train-all] done in {(time.time() - t0) / 60:.1f} min")
+    say(f"[train-all] done in {(time.time() - t0) / 60:.1f} min")
     return [final(base, v, root) for v in variants]

@@ -26,8 +26,10 @@ training sample); its RNG state is part of the resume state, as are the torch / 
 the optimizer, the EMA and the log, so resuming is exact (bitwise on CPU: see tests/test_train.py).
 
 Distributed: the same function under `torchrun --nproc_per_node N -m oawam_lite.train ...` uses DDP
-(gloo on CPU, NCCL on GPU); each rank takes a disjoint slice of the global batch of
-`cfg.batch_size * world_size` samples. For the `paper` preset (or `strategy="fsdp"`) the trunk's
+(gloo on CPU, NCCL on GPU). `cfg.batch_size` is the global batch, as the paper's App. G states it (all ranks
+together, one update): each of N ranks takes a disjoint slice of batch_size / N of the samples the one seeded
+sampler draws, so N ranks train on the same batches as one process does (and `compose_samples` is split the same
+way). For the `paper` preset (or `strategy="fsdp"`) the trunk's
 decoder layers and the model are sharded with FSDP2 (`torch.distributed.fsdp.fully_shard`) and
 bf16 compute on GPU; only rank 0 writes files, with a full (gathered) state dict.
 
@@ -268,6 +270,13 @@ class IndexSampler:
         self.perm, self.pos, self.epoch = sd["perm"].clone(), int(sd["pos"]), int(sd["epoch"])
 
 
+def rank_batch(sampler: IndexSampler, global_batch: int, d: Dist) -> list[int]:
+    """This rank's indices of the next global batch: the sampler draws `global_batch` indices (the same draw on
+    every rank, since each holds the same seeded sampler) and rank r takes every world-th from position r, so the
+    ranks' slices are disjoint and together are the batch one process would train on."""
+    return sampler.next(global_batch)[d.rank::d.world]
+
+
 def dataset_stats(dataset: Any) -> dict | None:
     """The dataset's data statistics (action normalization) as JSON values, or None if it has none."""
     for attr in ("stats", "action_stats", "norm_stats"):
@@ -372,6 +381,11 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
 
     # ---- model, optimizer, EMA, sampler (from the resume state when resuming) -------------------
     d = setup_distributed(cfg, strategy)
+    for field in ("batch_size", "compose_samples"):  # global counts: each rank takes its equal share
+        if getattr(cfg, field) % d.world:
+            raise TrainError(f"{field} = {getattr(cfg, field)} is the count for all {d.world} ranks together and "
+                             f"must divide evenly among them (e.g. --set {field}="
+                             f"{max(d.world, getattr(cfg, field) // d.world * d.world)})")
     full_trunk = stage == 2 and cfg.stage2_trunk == "full"
     lora = stage == 2 and not full_trunk
     model, init_meta = _build_model(cfg, variant_name, model_fn, None if resume else init, stats, d.device,
@@ -415,7 +429,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         for step in range(start, end):
             t0, c0 = time.perf_counter(), time.process_time()
             snap = (run.sampler.state_dict(), _rng_state())  # what an interrupted update must give back
-            idx = run.sampler.next(cfg.batch_size * d.world)[d.rank::d.world]
+            idx = rank_batch(run.sampler, cfg.batch_size, d)
             batch = _to_device(collate([dataset[i] for i in idx]), d.device)
             if "input_ids" in batch:
                 n_tokens = int(batch["input_ids"].numel()) * d.world
@@ -603,7 +617,7 @@ def _meta_common(cfg: Config, variant_name: str, total: int, stats: dict | None,
                           backend=ckpt.jsonable(getattr(dataset, "backend", None)),
                           cache=ckpt.jsonable(getattr(dataset, "root", None))),
                 vq_path=ckpt.jsonable(getattr(dataset, "vq_path", None)),
-                world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_size,
+                world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_size // d.world,
                 git=ckpt.git_commit())
     if resumed_meta:  # a resumed run keeps the init its first part recorded
         meta["init"] = resumed_meta.get("init")

@@ -31,12 +31,17 @@ class Dist:
         return self.rank == 0
 
 
+def launched_rank() -> int:
+    """This process's rank as torchrun set it (`RANK`; 0 in a plain process), readable before any process group."""
+    return int(os.environ.get("RANK", "0"))
+
+
 def setup_distributed(cfg: Config, strategy: str | None = None) -> Dist:
     """Read torchrun's environment; init the process group (NCCL on GPU, gloo on CPU) if world > 1."""
     import torch.distributed as dist
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    rank, local = launched_rank(), int(os.environ.get("LOCAL_RANK", "0"))
     cuda = torch.cuda.is_available()
     device = torch.device(f"cuda:{local}" if cuda else "cpu")
     if cuda:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -157,6 +156,7 @@ def status(cfg: Config, runs: list[StageRun], root: Path | None = None) -> list[
 
 def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, dataset_fn=None, **overrides) -> list[Path]:
     """Run `plan(variants)` for `preset` (resumable; see the module docstring). Returns the Stage-II folders."""
+    from .distributed import launched_rank
     from .train import train
 
     base = get_config(preset, **overrides)
@@ -164,7 +164,7 @@ def train_all(preset: str = "lite", variants=SHIPPED, root: Path | None = None, 
     rows = status(base, runs, root)
     # under torchrun every rank runs the plan (each update needs them all); rank 0 alone speaks. train() ends on a
     # barrier, so every rank reads the same finished folders before the next run
-    say = print if int(os.environ.get("RANK", "0")) == 0 else (lambda *a, **k: None)
+    say = print if launched_rank() == 0 else (lambda *a, **k: None)
     say("[train-all] plan: " + ", ".join(f"{r['run']} ({r['state']})" for r in rows))
     stale = [r for r in rows if r["state"] == "stale"]
     if stale:  # skipping it would chain today's recipe onto an old one; retraining over it would lose it

@@ -227,3 +227,26 @@ def test_region_sizes_do_not_depend_on_the_cameras():
     assert out[False, "libero"][:2] == out[True, "libero"][:2] == (True, 175)
     np.testing.assert_array_equal(out[False, "libero"][2], out[True, "libero"][2])
     assert out[True, "model"][:2] == (False, 175)
+
+
+@pytest.mark.sim
+def test_a_failed_rim_pinch_is_retried_on_another_side():
+    """libero_goal 5, the plate: whether a pinch of its sloped rim holds changes with the side, so a retry that
+    repeats the side that failed fails again. Each attempt of one pick takes a side at least 12 deg from the
+    ones before; a new pick starts from the best side again."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import ScriptedExpert
+
+    env = LiberoEnv("libero_goal", 5, get_config("debug"), cameras=False)
+    try:
+        env.reset(seed=10_000)
+        for _ in range(15):
+            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        ex = ScriptedExpert(env)
+        sides = [ex.plan_grasp("plate_1")[1] for _ in range(3)]
+        gaps = [abs((a - b + np.pi) % (2 * np.pi) - np.pi) for i, a in enumerate(sides) for b in sides[:i]]
+        assert min(gaps) >= np.radians(12) - 1e-9, np.degrees(sides)
+        ex.rim_tried = []  # what pick_place does at a new pick
+        assert ex.plan_grasp("plate_1")[1] == pytest.approx(sides[0])
+    finally:
+        env.close()

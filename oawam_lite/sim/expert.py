@@ -258,6 +258,11 @@ class Obstacles:
         return top
 
 
+def _wrap_pi(a: float) -> float:
+    """Angle difference of two directions, in [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
 def _wrap_half_pi(a: float) -> float:
     """Angle difference of two undirected axes, in (-pi/2, pi/2]."""
     return (a + np.pi / 2) % np.pi - np.pi / 2
@@ -277,6 +282,7 @@ class ScriptedExpert:
         self.done = False
         self.failed_reason = ""
         self.phase = "settle"  # what the plan is doing now: a timeout names it
+        self.rim_tried: list[float] = []  # rim-pinch sides (finger-axis yaw) of the current pick's attempts
         m = env.sim.model._model
         self._hand = m.body(env.raw.robots[0].robot_model.eef_name).id
         self._grip_site = env.raw.robots[0].eef_site_id
@@ -509,7 +515,11 @@ class ScriptedExpert:
         return np.array([g[0], g[1], gz]), float(ang), pts
 
     def _rim_grasp(self, pts: np.ndarray, centre: np.ndarray, near: np.ndarray, fixtures: Obstacles):
-        """Grip site on the rim wall, fingers radial (either side of the wall), wall nearest the robot first."""
+        """Grip site on the rim wall, fingers radial (either side of the wall), wall nearest the robot first. A retry
+        (`pick_place`'s next attempt) takes another side than the pinches that failed (`self.rim_tried`): on a plate's
+        sloped rim of overlapping slabs whether a pinch holds changes with the side from one 10-deg step to the next
+        (libero_goal 5, seed 10001: 108, 112.5 and 124 deg held, 96, 104, 116, 120 and 135 did not), so the same side
+        again fails again."""
         top = pts[:, 2].max()
         gz = max(top - 0.02, pts[:, 2].min() + self.p.min_grasp_height)  # a plate's rim is lower than a bowl's
         rim = pts[pts[:, 2] > top - 0.015]
@@ -524,9 +534,12 @@ class ScriptedExpert:
             clear = min(clear, fixtures.clearance(self.hand_points(np.r_[g, gz], ang)))
             toward = -np.dot(u, (centre - base[:2]) / max(np.linalg.norm(centre - base[:2]), 1e-6))
             score = min(clear, 0.05) + 0.02 * toward
+            if any(abs(_wrap_pi(ang - t)) < np.radians(12) for t in self.rim_tried):
+                score -= 1.0  # a side that failed: last
             if score > best_score:
                 best, best_score = (g, ang), score
         g, ang = best
+        self.rim_tried.append(float(ang))
         return np.array([g[0], g[1], gz]), float(ang), pts
 
     # ------------------------------------------------------------ plans
@@ -1363,6 +1376,7 @@ class ScriptedExpert:
 
     def pick_place(self, obj: str, target: str, pred: str) -> Iterator[np.ndarray]:
         p = self.p
+        self.rim_tried = []
         for attempt in range(3):
             self.phase = f"grasp {obj}" + (f" (attempt {attempt + 1})" if attempt else "")
             g, yaw, pts = self.plan_grasp(obj)

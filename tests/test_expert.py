@@ -10,6 +10,15 @@ import pytest
 from oawam_lite.config import get_config
 
 
+def _settle(env, seed: int) -> None:
+    """Reset `env` with `seed` and let the objects fall and settle as the expert's own first steps do (gripper open)."""
+    from oawam_lite.sim.settle import EXPERT_SETTLE_STEPS
+
+    env.reset(seed=seed)
+    for _ in range(EXPERT_SETTLE_STEPS):
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+
+
 @pytest.mark.sim
 def test_sampled_bowl_on_the_stove_starts_on_the_stove():
     """LIBERO samples "on the stove" from the stove's site before the stove moves: without homing the placed
@@ -174,9 +183,7 @@ def test_open_drawer_first_pushes_the_bowl_out_from_under_the_drawer():
 
     env = LiberoEnv("libero_goal", 3, get_config("debug"), cameras=False)
     try:
-        env.reset(seed=10_000)
-        for _ in range(15):
-            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        _settle(env, seed=10_000)
         ex = ScriptedExpert(env)
         site = "wooden_cabinet_1_top_region"
         j, opendir, thresh = ex._drawer(site)
@@ -235,16 +242,14 @@ def test_a_failed_rim_pinch_is_retried_on_another_side():
     repeats the side that failed fails again. Each attempt of one pick takes a side at least 12 deg from the
     ones before; a new pick starts from the best side again."""
     from oawam_lite.sim.env import LiberoEnv
-    from oawam_lite.sim.expert import ScriptedExpert
+    from oawam_lite.sim.expert import ScriptedExpert, _wrap_pi
 
     env = LiberoEnv("libero_goal", 5, get_config("debug"), cameras=False)
     try:
-        env.reset(seed=10_000)
-        for _ in range(15):
-            env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        _settle(env, seed=10_000)
         ex = ScriptedExpert(env)
         sides = [ex.plan_grasp("plate_1")[1] for _ in range(3)]
-        gaps = [abs((a - b + np.pi) % (2 * np.pi) - np.pi) for i, a in enumerate(sides) for b in sides[:i]]
+        gaps = [abs(_wrap_pi(a - b)) for i, a in enumerate(sides) for b in sides[:i]]
         assert min(gaps) >= np.radians(12) - 1e-9, np.degrees(sides)
         ex.rim_tried = []  # what pick_place does at a new pick
         assert ex.plan_grasp("plate_1")[1] == pytest.approx(sides[0])

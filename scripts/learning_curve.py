@@ -34,11 +34,17 @@ REGEN0 = "Stage-II updates: the family retrained on today's demos (checkpoints/r
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
+def _own_noise(checkpoint: Path) -> float | None:
+    """The checkpoint's own sampler scale (meta.json config.flow_noise; 1.0 where it predates the field), None
+    where the checkpoint is not here."""
+    meta = checkpoint / "meta.json"
+    return float(json.loads(meta.read_text())["config"].get("flow_noise", 1.0)) if meta.is_file() else None
+
+
 def _sampler_axis(checkpoint: Path, scale: float) -> str:
     """The `axis` of a checkpoint's rows from A^0 ~ N(0, scale^2 I): 'none' where that is the checkpoint's own
     sampler (meta.json config.flow_noise), else the study tag `oawam eval --noise-pct` writes (noise0, noise100)."""
-    meta = checkpoint / "meta.json"
-    own = json.loads(meta.read_text())["config"].get("flow_noise", 1.0) if meta.is_file() else None
+    own = _own_noise(checkpoint)
     return "none" if own is not None and abs(float(own) - scale) < 1e-9 else f"noise{round(100 * scale)}"
 
 
@@ -89,7 +95,10 @@ for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-p
         _file = R / (f"regen/eval_{_v}_libero_object.csv" if _k == _LITE.stage2_cycles
                      else f"learning_curve/regen/eval_{_v}_{_upd}upd_libero_object.csv")
         _ck = C / "regen" / f"lite_{run_name(_v, 2, _k)}"
-        POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd, _file, _ck, _sampler_axis(_ck, 1.0)))
+        if _own_noise(_ck) == 0.0:  # a cycle trained since the preset took A^0 = 0: its own rows are from A^0 = 0
+            POINTS.append((REGEN0, f"{_v}, from A^0 = 0", _upd, _file, _ck, "none"))
+        else:
+            POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd, _file, _ck, _sampler_axis(_ck, 1.0)))
 # the regen V0 with the two inference studies of the sampler (rows with axis noise0 / noise50)
 for _axis, _curve, _panel in (("noise0", NOISE0, REGEN0), ("noise50", NOISE50, REGEN)):
     for _k in range(1, _LITE.stage2_cycles + 1):
@@ -152,6 +161,8 @@ def main() -> None:
     a = ap.parse_args()
     panels: dict = {}
     for panel, curve, x, path, ck, *axis in POINTS:
+        if any(px == x for px, _ in panels.get(panel, {}).get(curve, [])):
+            continue  # the same episodes under a second file name (a plan file and a study file): drawn once
         df = _rows(path, ck, *axis)
         if df is None:
             print(f"left out: {panel}, {curve} at x = {x} (no rows of {ck.name}'s weights in {path.relative_to(REPO)} yet)")

@@ -116,12 +116,16 @@ def _done_keys(out_csv: Path | str | None, sha: str, columns: Sequence[str], key
 # today's demos in checkpoints/regen/ until it becomes the shipped one): the tables, the reproduction check and the
 # report's copy of the shipped rows all leave them out
 NOT_SHIPPED_FOLDERS = ("tmp", "learning_curve", "studies", "regen")
+# rows of checkpoints trained with a non-privileged perception setting (config pose_source / slot_source /
+# roles_from; docs/design.md): shipped, but read only by the attribution table (`tables.table_attribution`, from
+# this subfolder of the result folder), so that no table of the privileged defaults mixes them into a variant
+NONPRIV_FOLDER = "nonpriv"
 
 
 def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, list[str]]:
     """Every CSV under `results` whose header holds `columns`, concatenated; plus their file names. Folders
     named in NOT_SHIPPED_FOLDERS (`tmp`, `learning_curve`, `studies`, `regen`: rows that are not the shipped
-    checkpoints' table rows) are skipped.
+    checkpoints' table rows) and the NONPRIV_FOLDER (read on its own by the attribution table) are skipped.
 
     A row repeated by a rerun (same identity columns) is kept once (the last), so appending a rerun never
     double-counts episodes.
@@ -131,7 +135,7 @@ def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, lis
     frames, names = [], []
     if results.is_dir():
         for p in sorted(results.rglob("*.csv")):
-            if set(NOT_SHIPPED_FOLDERS) & set(p.relative_to(results).parts):
+            if {*NOT_SHIPPED_FOLDERS, NONPRIV_FOLDER} & set(p.relative_to(results).parts):
                 continue  # scratch rows, and rows of non-shipped checkpoints (learning-curve snapshots)
             try:
                 head = pd.read_csv(p, nrows=0)

@@ -150,6 +150,23 @@ def mean_of_rates(rates: Sequence[Rate]) -> Rate:
     return Rate(sum(r.k for r in rates), sum(r.n for r in rates), lo, hi, mean=m)
 
 
+def diff_ci(a: Rate, b: Rate) -> tuple[float, float, float]:
+    """The difference of two independent success rates a - b with its 95% interval, all in percentage points:
+    Newcombe's hybrid score interval (his method 10; his example 56/70 vs 48/80 gives 0.0524 to 0.3339), built
+    from each rate's Wilson interval. It stays inside [-100, 100] and keeps its width at 0/n or n/n, where the
+    normal approximation collapses; nan where either side was not run.
+
+    >>> [round(x, 1) for x in diff_ci(Rate(56, 70), Rate(48, 80))]
+    [20.0, 5.2, 33.4]
+    """
+    if a.n == 0 or b.n == 0:
+        return float("nan"), float("nan"), float("nan")
+    d = a.p - b.p
+    lo = d - math.sqrt((a.p - a.lo) ** 2 + (b.hi - b.p) ** 2)
+    hi = d + math.sqrt((a.hi - a.p) ** 2 + (b.p - b.lo) ** 2)
+    return 100 * d, 100 * lo, 100 * hi
+
+
 def mcnemar_exact(b: int, c: int) -> float:
     """Two-sided exact McNemar p-value from the discordant counts of a paired comparison: b episodes only the
     first policy solved, c only the second (a binomial test of b against Bin(b + c, 1/2)); 1.0 when b = c = 0.

@@ -12,6 +12,9 @@ paper's numbers (`oawam_lite.paper.paper_table`, always labelled as the paper's)
 - diagnostics: target attention mass, swap binding, permutation KL, action L2, insertion drift, and the
   perception / policy failure split;
 - latency per action chunk beside the paper's A100 table;
+- attribution (after the paper's Fig. "attribution"): holistic, V2 and V0 in distribution and on the camera axis
+  (levels 1, 3, 5), each with the privileged perception inputs and without them (rows of the result folder's
+  `nonpriv/`), and the differences that split the OA constraint's share from the privileged inputs' share;
 - plots: radar over the seven axes, success vs camera level (V0, V1), role-query attention over slot types,
   top-down end-effector trajectories under a swap.
 
@@ -623,6 +626,141 @@ def table_latency(lat: pd.DataFrame, names: list[str], results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ---- the attribution of robustness: OA constraint against privileged inputs (the paper's Fig. "attribution") --------
+# the perception inputs the kit gives its slots by default (config fields; docs/design.md "privileged inputs")
+PRIVILEGED_INPUTS = {"pose_source": "sim", "slot_source": "sim", "roles_from": "bddl"}
+ATTRIBUTION_VARIANTS = ("holistic", "V2", "V0")
+ATTRIBUTION_CAMERA_LEVELS = (1, 3, 5)
+_PRIVILEGED = "privileged (sim pose, every sim object, BDDL roles)"
+
+
+def perception_setting(checkpoint: str | Path) -> str:
+    """The perception inputs a checkpoint was trained with, read from its meta.json config: the privileged label
+    where every field of PRIVILEGED_INPUTS has its default (a checkpoint that predates the fields records none:
+    it was trained with the defaults), else the fields that differ ('pose_source=camera'); 'unknown (...)' where
+    the checkpoint folder is not here. A relative path is taken from the working directory, else the repo."""
+    import json
+
+    from .paths import REPO
+
+    ck = Path(checkpoint)
+    meta = next((c / "meta.json" for c in (ck, REPO / ck) if (c / "meta.json").is_file()), None)
+    if meta is None:
+        return f"unknown (no meta.json of `{checkpoint}` here)"
+    cfg = json.loads(meta.read_text()).get("config") or {}
+    diff = [f"{k}={cfg[k]}" for k, v in PRIVILEGED_INPUTS.items() if k in cfg and cfg[k] != v]
+    return ", ".join(diff) if diff else _PRIVILEGED
+
+
+def _gain(a: pd.DataFrame, b: pd.DataFrame) -> str:
+    """a - b in points with Newcombe's 95% interval, plus the exact McNemar test on the episodes both ran."""
+    from .stats import diff_ci, paired
+
+    if not len(a) or not len(b):
+        return "not run"
+    d, lo, hi = diff_ci(rate_of(a), rate_of(b))
+    text = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}] (n {len(a)} vs {len(b)})"
+    keys = [k for k in ("suite", "task", "axis", "level", "init_state", "seed", "episode") if k in a and k in b]
+    if not a.duplicated(keys).any() and not b.duplicated(keys).any():
+        pr = paired(a, b, keys)
+        if pr["n"]:
+            text += f"; paired on {pr['n']}: {pr['only_a']} vs {pr['only_b']}, p = {pr['p']:.2g}"
+    return text
+
+
+def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> str:
+    """How much of V0's camera robustness comes from the OA constraint (V0 - V2, the paper's decomposition) and how
+    much from the privileged inputs the kit gives its slots (privileged - non-privileged, the same variant): success
+    in distribution and on the camera axis at levels 1, 3, 5 for holistic, V2 and V0, each with the perception
+    setting its checkpoint was trained with (`perception_setting`), then the differences with 95% intervals.
+    `ro`: the privileged tables' rows; `ro_np`: the rows of the result folder's NONPRIV_FOLDER."""
+    from .results import NONPRIV_FOLDER
+
+    lines = ["# Attribution of robustness (kit): the OA constraint against the privileged inputs", "",
+             "After the paper's Fig. \"attribution\". The paper splits V0's gain over the slot-only control V2 into the "
+             "OA constraint alone; its slots, like the kit's, get the simulator's world-frame pose, which no camera "
+             "move changes. The kit's slots also get the simulator's masks with persistent ids, a slot for every "
+             "object and roles from the BDDL goal. Here each variant is trained and evaluated with the privileged "
+             "inputs and with non-privileged ones (config `pose_source`, `slot_source`, `roles_from`; "
+             "docs/design.md), so the two sources of camera robustness are told apart. Success % [95% Wilson "
+             "interval] n; camera 1,3,5: the three levels pooled; differences in points with Newcombe's 95% "
+             "interval and, on the episodes both ran, the exact McNemar test.", ""]
+    frames = []
+    for df, folder in ((ro, "."), (ro_np, NONPRIV_FOLDER)):
+        if len(df):
+            d = df[df["variant"].astype(str).isin(ATTRIBUTION_VARIANTS)].copy()
+            d["inputs"] = d["checkpoint"].astype(str).map(perception_setting)
+            d["folder"] = folder
+            frames.append(d)
+    rows = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
+    if len(rows):  # a row of the non-privileged folder whose checkpoint is privileged is not what it says it is
+        wrong = rows[(rows["folder"] == NONPRIV_FOLDER) & (rows["inputs"] == _PRIVILEGED)
+                     & (rows["variant"] != "holistic")]
+        if len(wrong):
+            lines += [f"_Left out: {len(wrong)} rows under `{NONPRIV_FOLDER}/` whose checkpoints "
+                      f"({', '.join(sorted(set(wrong['checkpoint'].astype(str))))}) record the privileged inputs._", ""]
+            rows = rows.drop(wrong.index)
+        rows.loc[rows["variant"] == "holistic", "inputs"] = "no slots (image + instruction)"
+    cells: dict[tuple[str, str], dict[str, pd.DataFrame]] = {}
+    for (v, inputs), d in (rows.groupby(["variant", "inputs"], sort=False) if len(rows) else []):
+        cam = d[(d["axis"] == "camera") & d["level"].isin(ATTRIBUTION_CAMERA_LEVELS)]
+        c = {"in distribution": d[d["axis"] == "none"], "camera 1,3,5": cam}
+        c.update({f"camera {lv}": cam[cam["level"] == lv] for lv in ATTRIBUTION_CAMERA_LEVELS})
+        cells[(str(v), str(inputs))] = c
+    cols = ["in distribution", *(f"camera {lv}" for lv in ATTRIBUTION_CAMERA_LEVELS), "camera 1,3,5"]
+    have = [k for k in cells if any(len(cells[k][c]) for c in cols)]
+    if not have:
+        lines += [_missing("rollouts of holistic, V2 or V0 in distribution or on the camera axis", results,
+                           "oawam eval --checkpoint <ck> --axis camera --levels 1,3,5 ..."), ""]
+    else:
+        have.sort(key=lambda k: (ATTRIBUTION_VARIANTS.index(k[0]), k[1] != _PRIVILEGED, k[1]))
+        lines += [markdown_table(pd.DataFrame([{"variant": v, "inputs": inp,
+                                                **{c: str(rate_of(cells[(v, inp)][c])) if len(cells[(v, inp)][c])
+                                                   else "not run" for c in cols}} for v, inp in have])), ""]
+        gains = []
+        settings = sorted({inp for v, inp in have if v != "holistic"})
+        for inp in settings:  # the OA constraint at fixed inputs
+            if ("V0", inp) in cells and ("V2", inp) in cells:
+                gains.append({"difference": "OA constraint: V0 - V2", "inputs": inp,
+                              **{c: _gain(cells[("V0", inp)][c], cells[("V2", inp)][c])
+                                 for c in ("in distribution", "camera 1,3,5")}})
+        for v in ("V0", "V2"):  # the privileged inputs at a fixed variant
+            for inp in settings:
+                if inp != _PRIVILEGED and (v, _PRIVILEGED) in cells and (v, inp) in cells:
+                    gains.append({"difference": f"privileged inputs, {v}", "inputs": f"privileged - {inp}",
+                                  **{c: _gain(cells[(v, _PRIVILEGED)][c], cells[(v, inp)][c])
+                                     for c in ("in distribution", "camera 1,3,5")}})
+        hol = [k for k in cells if k[0] == "holistic"]
+        for inp in settings:
+            for h in hol:
+                if ("V2", inp) in cells:
+                    gains.append({"difference": "slot tokens: V2 - holistic", "inputs": inp,
+                                  **{c: _gain(cells[("V2", inp)][c], cells[h][c])
+                                     for c in ("in distribution", "camera 1,3,5")}})
+        lines += ["## Differences", ""]
+        lines += ([markdown_table(pd.DataFrame(gains)), ""] if gains else
+                  ["_No difference can be formed yet: it needs the same cells of two rows above (V0 and V2 with the "
+                   "same inputs, or one variant with both settings)._", ""])
+        missing = [f"{v} ({'non-privileged' if p else 'privileged'})" for v in ("V0", "V2") for p in (False, True)
+                   if not any(k[0] == v and (k[1] != _PRIVILEGED) == p for k in have)]
+        if missing:
+            lines += [f"Not measured yet: {', '.join(missing)}; non-privileged rows go under "
+                      f"`{results}/{NONPRIV_FOLDER}/`.", ""]
+        used = pd.concat([cells[k][c] for k in have for c in ("in distribution", "camera 1,3,5")])
+        srcs = sorted({(f"{NONPRIV_FOLDER}/" if fo == NONPRIV_FOLDER else "") + str(f)
+                       for fo, f in zip(used["folder"], used.get("source_file", ["?"] * len(used)), strict=True)})
+        lines += [f"Sources: {len(used)} rows of {', '.join(f'`{n}`' for n in srcs)}.", ""]
+    def pa(col: str, row: str) -> float:
+        return _paper("ablation_oa", col, row)
+
+    lines += ["## The paper's decomposition (oa-wam.tex, Fig. \"attribution\"; reported, not measured here)", "",
+              f"- V2 -> V0 (the OA constraint, privileged world-frame pose in both): LIBERO "
+              f"{_n(pa('libero', 'V2'))} -> {_n(pa('libero', 'V0'))}, LP camera {_n(pa('lp_camera', 'V2'))} -> "
+              f"{_n(pa('lp_camera', 'V0'))}, LP avg {_n(pa('lp_avg', 'V2'))} -> {_n(pa('lp_avg', 'V0'))}.",
+              "- The paper does not measure its variants without the privileged pose, so it has no second row.", ""]
+    return "\n".join(lines) + "\n"
+
+
 # ---- the entry point ------------------------------------------------------------------------------------------------
 def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("reports/lite")) -> list[tuple[str, str]]:
     """Write every kit table (markdown) and plot (PNG) into `out_dir`; return [(title, path relative to out_dir)].
@@ -655,6 +793,11 @@ def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("rep
     put("diagnostics.md", "Diagnostics", table_diagnostics(ro, dg, sw, [", ".join(n_ro), ", ".join(n_dg),
                                                                          ", ".join(n_sw)], results))
     put("latency.md", "Latency per action chunk", table_latency(lat, n_lat, results))
+    from .results import NONPRIV_FOLDER
+
+    ro_np = load_results(results / NONPRIV_FOLDER)["rollouts"][0]
+    put("attribution.md", "Attribution: OA constraint vs privileged inputs",
+        table_attribution(ro, ro_np, results))
     if len(ro):  # the per-episode rows, for anyone who wants to recompute a number
         ro.drop(columns=["source_file"]).to_csv(out_dir / "tables" / "rollouts_all.csv", index=False)
         out.append(("All rollout rows used above (CSV)", "tables/rollouts_all.csv"))

@@ -148,7 +148,7 @@ def test_missing_csvs_say_so(tmp_path):
     out = tmp_path / "report"
     items = write_tables(tmp_path / "no_results_here", out)
     for name in ("table1_libero.md", "table2_perturbations.md", "a1_oa_factorial.md", "a2_swap_binding.md",
-                 "a4_compose_loss.md", "diagnostics.md", "latency.md"):
+                 "a4_compose_loss.md", "diagnostics.md", "latency.md", "attribution.md"):
         text = (out / "tables" / name).read_text()
         assert "No kit numbers yet" in text, name
         assert "kit, measured" not in text, name  # no kit row was made up
@@ -490,3 +490,66 @@ def test_table2_shows_liberoplus_task_files_beside_the_kit_axes(tmp_path):
     res2 = tmp_path / "r2"
     append_rows(res2 / "eval_V0.csv", rows, COLS)
     assert "LIBERO-plus's own task files" not in _render(res2)["t2"]
+
+
+def _ck(root, name, **config):
+    """A checkpoint folder with only the meta.json the attribution table reads (its config's perception fields)."""
+    import json
+
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "meta.json").write_text(json.dumps({"preset": "debug", "variant": name.split("_")[0], "config": config}))
+    return str(d)
+
+
+def _cam_rows(ck, variant, k, n, axis="camera", level=1):
+    rows = _rollouts(variant, axis, k, n, level=level)
+    for r in rows:
+        r["checkpoint"] = ck
+    return rows
+
+
+def test_attribution_splits_the_oa_constraint_from_the_privileged_inputs(tmp_path):
+    from oawam_lite.results import NONPRIV_FOLDER
+    from oawam_lite.stats import diff_ci
+    from oawam_lite.tables import table_attribution
+
+    cks = tmp_path / "ck"
+    v0 = _ck(cks, "V0_priv", pose_source="sim")
+    v2 = _ck(cks, "V2_priv")  # records no perception field: trained before the fields, i.e. with the defaults
+    v0c = _ck(cks, "V0_cam", pose_source="camera", slot_source="sim", roles_from="bddl")
+    wrong = _ck(cks, "V2_claims_nonpriv", pose_source="sim")
+    res = tmp_path / "results"
+    cols = COLS
+    append_rows(res / "eval_V0.csv", _cam_rows(v0, "V0", 40, 50) + _cam_rows(v0, "V0", 45, 50, axis="none"), cols)
+    append_rows(res / "eval_V2.csv", _cam_rows(v2, "V2", 20, 50) + _cam_rows(v2, "V2", 44, 50, axis="none"), cols)
+    append_rows(res / NONPRIV_FOLDER / "eval_V0_cam.csv", _cam_rows(v0c, "V0", 10, 50), cols)
+    append_rows(res / NONPRIV_FOLDER / "eval_V2_wrong.csv", _cam_rows(wrong, "V2", 50, 50), cols)
+
+    ro, _ = load_results(res)["rollouts"]
+    assert set(ro["checkpoint"]) == {v0, v2}  # the non-privileged folder never enters the privileged tables
+    ro_np, _ = load_results(res / NONPRIV_FOLDER)["rollouts"]
+    text = table_attribution(ro, ro_np, res)
+
+    assert "| V0 | privileged (sim pose, every sim object, BDDL roles) | 90.0" in text
+    assert "| V0 | pose_source=camera | not run | 20.0" in text  # its camera 1 cell: 10/50
+    assert "| V2 | privileged" in text
+    # the OA constraint at the privileged inputs: camera 40/50 - 20/50, with Newcombe's interval
+    d, lo, hi = diff_ci(Rate(40, 50), Rate(20, 50))
+    assert "| OA constraint: V0 - V2 | privileged (sim pose, every sim object, BDDL roles) | +2.0" in text
+    assert f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}] (n 50 vs 50); paired on 50: 20 vs 0" in text
+    # the privileged inputs for V0 on the camera axis: 40/50 against 10/50
+    d, lo, hi = diff_ci(Rate(40, 50), Rate(10, 50))
+    assert f"| privileged inputs, V0 | privileged - pose_source=camera | not run | {d:+.1f} [{lo:+.1f}" in text
+    # rows filed as non-privileged whose checkpoint records the privileged inputs are left out, by name
+    assert f"Left out: 50 rows under `{NONPRIV_FOLDER}/`" in text and wrong in text
+    assert "Not measured yet: V2 (non-privileged)" in text
+    assert "LP camera 60.5 -> 80.5" in text  # the paper's numbers, read from its CSV, labelled as the paper's
+
+
+def test_attribution_without_rows_says_what_to_run(tmp_path):
+    from oawam_lite.tables import table_attribution
+
+    empty = load_results(tmp_path)["rollouts"][0]
+    text = table_attribution(empty, empty, tmp_path)
+    assert "No kit numbers yet" in text and "| V0 |" not in text

@@ -43,7 +43,8 @@ def _cmd_vq(a: argparse.Namespace) -> None:
 def _cmd_cache(a: argparse.Namespace) -> None:
     from .dataset import build_cache
 
-    build_cache(get_config(a.preset))
+    cfg = get_config(a.preset)
+    build_cache(dataclasses.replace(cfg, **_parse_sets(cfg, a.set or [])))
 
 
 def _cmd_train(a: argparse.Namespace) -> None:
@@ -191,6 +192,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("cache", help="run frozen perception once over the demos and cache slots + VQ codes")
     preset(s)
+    s.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="a config field for the perception, e.g. pose_source=camera (a non-privileged setting: its "
+                        "cache goes to data/cache/<preset>__pose_source-camera, beside the default one)")
     s.set_defaults(fn=_cmd_cache)
 
     s = sub.add_parser("train", help="train one stage of one variant")

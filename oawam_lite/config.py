@@ -315,6 +315,17 @@ BEFORE_FIELD_EXISTED: dict[str, object] = {
 }
 
 
+# The perception inputs the kit gives its slots by default, which the paper's perception would have to find (issue
+# 13; docs/design.md "privileged inputs"): world-frame simulator poses, a slot for every simulator object, roles from
+# the BDDL goal. A config with other values is a non-privileged setting; its cache and its rows live apart.
+PRIVILEGED_INPUTS: dict[str, str] = {"pose_source": "sim", "slot_source": "sim", "roles_from": "bddl"}
+
+
+def perception_inputs(cfg: Config) -> dict[str, str]:
+    """The config's perception-input fields ({field: value} for each of PRIVILEGED_INPUTS)."""
+    return {k: getattr(cfg, k) for k in PRIVILEGED_INPUTS}
+
+
 def _unknown(kind: str, name: str, valid) -> ValueError:
     return ValueError(f"unknown {kind} '{name}'.{did_you_mean(name, valid)} Valid: {sorted(valid)}")
 

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import Config
+from .config import PRIVILEGED_INPUTS, Config, perception_inputs
 from .paths import cache_dir, demos_dir
 from .sequence import build_sequence, sequence_layout
 
@@ -245,12 +245,30 @@ def split_episodes(keys: list[str], seed: int, val_frac: float = 0.1) -> dict[st
     return {k: ("val" if i in val else "train") for i, k in enumerate(keys)}
 
 
+def default_cache(cfg: Config) -> Path:
+    """Where the preset's perception cache lives: `data/cache/<preset>` with the privileged inputs (the default),
+    `data/cache/<preset>__<field>-<value>...` for a non-privileged setting (config.PRIVILEGED_INPUTS), so that
+    building one never overwrites the other."""
+    diff = [f"{k}-{v}" for k, v in perception_inputs(cfg).items() if v != PRIVILEGED_INPUTS[k]]
+    root = cache_dir(cfg.name)
+    return root if not diff else root.with_name("__".join([root.name, *diff]))
+
+
+def cache_inputs(index: dict) -> dict[str, str]:
+    """The perception inputs a cache was built with (its index.json backend 'privileged' entry, written whenever
+    they are not the defaults; a cache without it was built with the defaults)."""
+    return {**PRIVILEGED_INPUTS, **((index.get("backend") or {}).get("privileged") or {})}
+
+
 def write_cache(cfg: Config, episodes: list[dict], out: Path | None = None, backend: dict | None = None) -> Path:
     """Write perceived episodes (dicts of `perceive_episode` + 'actions', 'instruction', 'key', ...) as a cache.
 
     Splits by episode, fits the normalization statistics on the train split only and writes `stats.json`.
     """
-    out = Path(out) if out is not None else cache_dir(cfg.name)
+    out = Path(out) if out is not None else default_cache(cfg)
+    backend = dict(backend or {})
+    if perception_inputs(cfg) != PRIVILEGED_INPUTS:  # the setting the slots were computed with, checked on read
+        backend["privileged"] = perception_inputs(cfg)
     out.mkdir(parents=True, exist_ok=True)
     keys = [e["key"] for e in episodes]
     if len(set(keys)) != len(keys):
@@ -373,10 +391,16 @@ class SampleDataset(torch.utils.data.Dataset):
         if split not in ("train", "val"):
             raise ValueError(f"SampleDataset: split must be 'train' or 'val', got {split!r}")
         self.cfg, self.split = cfg, split
-        root = Path(cache) if cache is not None else cache_dir(cfg.name)
+        root = Path(cache) if cache is not None else default_cache(cfg)
+        sets = "".join(f" --set {k}={v}" for k, v in perception_inputs(cfg).items() if v != PRIVILEGED_INPUTS[k])
         if not (root / INDEX_FILE).exists():
-            raise FileNotFoundError(f"no perception cache at {root}; build it with `oawam cache --preset {cfg.name}`")
+            raise FileNotFoundError(f"no perception cache at {root}; build it with `oawam cache --preset {cfg.name}"
+                                    f"{sets}`")
         index = json.loads((root / INDEX_FILE).read_text())
+        if cache_inputs(index) != perception_inputs(cfg):  # slots computed with other inputs than the model reads
+            raise ValueError(f"perception cache {root} was built with {cache_inputs(index)}, but the config asks for "
+                             f"{perception_inputs(cfg)}: build the matching cache with `oawam cache --preset "
+                             f"{cfg.name}{sets}`")
         self.stats = json.loads((root / STATS_FILE).read_text())
         self.backend = index.get("backend", {})
         self.episodes, self.items = [], []

@@ -63,7 +63,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .config import Config
+from .config import PRIVILEGED_INPUTS, Config, perception_inputs
 from .language import (
     ROBOT_PHRASE,
     UNKNOWN,
@@ -278,9 +278,8 @@ class EpisodePerception:
         self.layout = raw_slot_layout(cfg)
         self.backend = {"masks": MASK_BACKEND, "features": getattr(vq, "backend", type(vq).__name__),
                         "labels": self.labels.backend}
-        if (cfg.pose_source, cfg.slot_source, cfg.roles_from) != ("sim", "sim", "bddl"):
-            self.backend["privileged"] = {"pose_source": cfg.pose_source, "slot_source": cfg.slot_source,
-                                          "roles_from": cfg.roles_from}
+        if perception_inputs(cfg) != PRIVILEGED_INPUTS:
+            self.backend["privileged"] = perception_inputs(cfg)
         self.slot_names: list[str] = []
 
     # ---- t = 0 ----------------------------------------------------------------------------------

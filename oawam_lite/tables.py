@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .config import OSC_POS_SCALE
+from .config import OSC_POS_SCALE, PRIVILEGED_INPUTS
 from .paper import markdown_table, paper_table
 
 # the names marked F401 are not used here; they stay importable from here, as before the split
@@ -627,8 +627,6 @@ def table_latency(lat: pd.DataFrame, names: list[str], results: Path) -> str:
 
 
 # ---- the attribution of robustness: OA constraint against privileged inputs (the paper's Fig. "attribution") --------
-# the perception inputs the kit gives its slots by default (config fields; docs/design.md "privileged inputs")
-PRIVILEGED_INPUTS = {"pose_source": "sim", "slot_source": "sim", "roles_from": "bddl"}
 ATTRIBUTION_VARIANTS = ("holistic", "V2", "V0")
 ATTRIBUTION_CAMERA_LEVELS = (1, 3, 5)
 _PRIVILEGED = "privileged (sim pose, every sim object, BDDL roles)"

@@ -252,3 +252,30 @@ def test_train_demos_keeps_the_first_k_training_demos_of_each_task(tmp_path):
     assert sorted(e["key"] for e in two.episodes) == sorted(want)
     assert len(two) == sum(3 + int(k.rsplit("__d", 1)[1]) for k in want) < len(every)
     assert len(val_two) == len(val_all)  # the validation split is never cut
+
+
+def test_a_cache_serves_only_the_perception_inputs_it_was_built_with(cache, tmp_path, monkeypatch):
+    """Slots computed with the privileged inputs must not train a non-privileged model (or the reverse): the cache
+    records its setting, reading it with another is refused naming both, and each setting has its own folder."""
+    import dataclasses
+
+    from oawam_lite.dataset import cache_inputs, default_cache
+
+    cfg, root, eps = cache
+    cam = dataclasses.replace(cfg, pose_source="camera")
+    with pytest.raises(ValueError, match=r"built with \{'pose_source': 'sim'.*asks for \{'pose_source': 'camera'"):
+        SampleDataset(cam, "train", root)
+    # a cache written under the non-privileged setting says so and serves only that setting
+    root_cam = write_cache(cam, eps, tmp_path / "cache_cam")
+    index = json.loads((root_cam / "index.json").read_text())
+    assert cache_inputs(index) == {"pose_source": "camera", "slot_source": "sim", "roles_from": "bddl"}
+    assert len(SampleDataset(cam, "train", root_cam)) == len(SampleDataset(cfg, "train", root))
+    with pytest.raises(ValueError, match="oawam cache --preset debug`"):
+        SampleDataset(cfg, "train", root_cam)
+    # the default folders of the two settings differ, so building one never overwrites the other
+    monkeypatch.setenv("OAWAM_DATA", str(tmp_path / "data"))
+    assert default_cache(cfg) == tmp_path / "data" / "cache" / "debug"
+    assert default_cache(dataclasses.replace(cam, slot_source="visible")) == (
+        tmp_path / "data" / "cache" / "debug__pose_source-camera__slot_source-visible")
+    with pytest.raises(FileNotFoundError, match="oawam cache --preset debug --set pose_source=camera`"):
+        SampleDataset(cam, "train")

@@ -326,6 +326,12 @@ def perception_inputs(cfg: Config) -> dict[str, str]:
     return {k: getattr(cfg, k) for k in PRIVILEGED_INPUTS}
 
 
+def nonprivileged(inputs: dict) -> dict[str, str]:
+    """The perception-input fields of `inputs` (a config's `perception_inputs`, or a meta.json config, which may
+    not record them: then they are the defaults) that differ from PRIVILEGED_INPUTS; {} for the privileged setting."""
+    return {k: inputs[k] for k, v in PRIVILEGED_INPUTS.items() if k in inputs and inputs[k] != v}
+
+
 def _unknown(kind: str, name: str, valid) -> ValueError:
     return ValueError(f"unknown {kind} '{name}'.{did_you_mean(name, valid)} Valid: {sorted(valid)}")
 

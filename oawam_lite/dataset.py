@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import PRIVILEGED_INPUTS, Config, perception_inputs
+from .config import PRIVILEGED_INPUTS, Config, nonprivileged, perception_inputs
 from .paths import cache_dir, demos_dir
 from .sequence import build_sequence, sequence_layout
 
@@ -249,7 +249,7 @@ def default_cache(cfg: Config) -> Path:
     """Where the preset's perception cache lives: `data/cache/<preset>` with the privileged inputs (the default),
     `data/cache/<preset>__<field>-<value>...` for a non-privileged setting (config.PRIVILEGED_INPUTS), so that
     building one never overwrites the other."""
-    diff = [f"{k}-{v}" for k, v in perception_inputs(cfg).items() if v != PRIVILEGED_INPUTS[k]]
+    diff = [f"{k}-{v}" for k, v in nonprivileged(perception_inputs(cfg)).items()]
     root = cache_dir(cfg.name)
     return root if not diff else root.with_name("__".join([root.name, *diff]))
 
@@ -267,7 +267,7 @@ def write_cache(cfg: Config, episodes: list[dict], out: Path | None = None, back
     """
     out = Path(out) if out is not None else default_cache(cfg)
     backend = dict(backend or {})
-    if perception_inputs(cfg) != PRIVILEGED_INPUTS:  # the setting the slots were computed with, checked on read
+    if nonprivileged(perception_inputs(cfg)):  # the setting the slots were computed with, checked on read
         backend["privileged"] = perception_inputs(cfg)
     out.mkdir(parents=True, exist_ok=True)
     keys = [e["key"] for e in episodes]
@@ -392,7 +392,7 @@ class SampleDataset(torch.utils.data.Dataset):
             raise ValueError(f"SampleDataset: split must be 'train' or 'val', got {split!r}")
         self.cfg, self.split = cfg, split
         root = Path(cache) if cache is not None else default_cache(cfg)
-        sets = "".join(f" --set {k}={v}" for k, v in perception_inputs(cfg).items() if v != PRIVILEGED_INPUTS[k])
+        sets = "".join(f" --set {k}={v}" for k, v in nonprivileged(perception_inputs(cfg)).items())
         if not (root / INDEX_FILE).exists():
             raise FileNotFoundError(f"no perception cache at {root}; build it with `oawam cache --preset {cfg.name}"
                                     f"{sets}`")

@@ -63,7 +63,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .config import PRIVILEGED_INPUTS, Config, perception_inputs
+from .config import Config, nonprivileged, perception_inputs
 from .language import (
     ROBOT_PHRASE,
     UNKNOWN,
@@ -278,7 +278,7 @@ class EpisodePerception:
         self.layout = raw_slot_layout(cfg)
         self.backend = {"masks": MASK_BACKEND, "features": getattr(vq, "backend", type(vq).__name__),
                         "labels": self.labels.backend}
-        if perception_inputs(cfg) != PRIVILEGED_INPUTS:
+        if nonprivileged(perception_inputs(cfg)):
             self.backend["privileged"] = perception_inputs(cfg)
         self.slot_names: list[str] = []
 

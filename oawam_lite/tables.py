@@ -37,18 +37,21 @@ importable from here.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from .config import OSC_POS_SCALE, PRIVILEGED_INPUTS
+from .config import OSC_POS_SCALE, nonprivileged
 from .paper import markdown_table, paper_table
+from .paths import REPO
 
 # the names marked F401 are not used here; they stay importable from here, as before the split
 from .results import (
     DIAG_COLUMNS,  # noqa: F401
+    NONPRIV_FOLDER,
     ROLLOUT_COLUMNS,  # noqa: F401
     SLOT_TYPES,  # noqa: F401
     SWAP_COLUMNS,  # noqa: F401
@@ -60,14 +63,17 @@ from .sim.liberoplus import row_axis
 from .sim.perturb import AXES
 from .stats import (
     NOT_RUN,
+    PAIR_KEYS,
     Z95,  # noqa: F401
     Rate,
     axis_rate,
     betainc_reg,  # noqa: F401
+    diff_ci,
     fmt_mean,
     mean_ci,
     mean_of_rates,
     mean_rate_ci,  # noqa: F401
+    paired,
     paper_vs_interval,
     pattern_sentence,
     rate_of,
@@ -630,36 +636,30 @@ def table_latency(lat: pd.DataFrame, names: list[str], results: Path) -> str:
 ATTRIBUTION_VARIANTS = ("holistic", "V2", "V0")
 ATTRIBUTION_CAMERA_LEVELS = (1, 3, 5)
 _PRIVILEGED = "privileged (sim pose, every sim object, BDDL roles)"
+_NO_SLOTS = "no slots (image + instruction)"  # holistic: whatever it was trained with, it reads no slot
 
 
 def perception_setting(checkpoint: str | Path) -> str:
     """The perception inputs a checkpoint was trained with, read from its meta.json config: the privileged label
-    where every field of PRIVILEGED_INPUTS has its default (a checkpoint that predates the fields records none:
+    where every field of config.PRIVILEGED_INPUTS has its default (a checkpoint that predates the fields records none:
     it was trained with the defaults), else the fields that differ ('pose_source=camera'); 'unknown (...)' where
     the checkpoint folder is not here. A relative path is taken from the working directory, else the repo."""
-    import json
-
-    from .paths import REPO
-
     ck = Path(checkpoint)
     meta = next((c / "meta.json" for c in (ck, REPO / ck) if (c / "meta.json").is_file()), None)
     if meta is None:
         return f"unknown (no meta.json of `{checkpoint}` here)"
-    cfg = json.loads(meta.read_text()).get("config") or {}
-    diff = [f"{k}={cfg[k]}" for k, v in PRIVILEGED_INPUTS.items() if k in cfg and cfg[k] != v]
-    return ", ".join(diff) if diff else _PRIVILEGED
+    diff = nonprivileged(json.loads(meta.read_text()).get("config") or {})
+    return ", ".join(f"{k}={v}" for k, v in diff.items()) if diff else _PRIVILEGED
 
 
 def _gain(a: pd.DataFrame, b: pd.DataFrame) -> str:
     """a - b in points with Newcombe's 95% interval, plus the exact McNemar test on the episodes both ran."""
-    from .stats import diff_ci, paired
-
     if not len(a) or not len(b):
         return "not run"
     d, lo, hi = diff_ci(rate_of(a), rate_of(b))
     text = f"{d:+.1f} [{lo:+.1f}, {hi:+.1f}] (n {len(a)} vs {len(b)})"
-    keys = [k for k in ("suite", "task", "axis", "level", "init_state", "seed", "episode") if k in a and k in b]
-    if not a.duplicated(keys).any() and not b.duplicated(keys).any():
+    keys = [k for k in PAIR_KEYS if k in a and k in b]
+    if not a.duplicated(keys).any() and not b.duplicated(keys).any():  # `paired` refuses rows that repeat an episode
         pr = paired(a, b, keys)
         if pr["n"]:
             text += f"; paired on {pr['n']}: {pr['only_a']} vs {pr['only_b']}, p = {pr['p']:.2g}"
@@ -672,8 +672,6 @@ def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> s
     in distribution and on the camera axis at levels 1, 3, 5 for holistic, V2 and V0, each with the perception
     setting its checkpoint was trained with (`perception_setting`), then the differences with 95% intervals.
     `ro`: the privileged tables' rows; `ro_np`: the rows of the result folder's NONPRIV_FOLDER."""
-    from .results import NONPRIV_FOLDER
-
     lines = ["# Attribution of robustness (kit): the OA constraint against the privileged inputs", "",
              "After the paper's Fig. \"attribution\". The paper splits V0's gain over the slot-only control V2 into the "
              "OA constraint alone; its slots, like the kit's, get the simulator's world-frame pose, which no camera "
@@ -687,7 +685,8 @@ def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> s
     for df, folder in ((ro, "."), (ro_np, NONPRIV_FOLDER)):
         if len(df):
             d = df[df["variant"].astype(str).isin(ATTRIBUTION_VARIANTS)].copy()
-            d["inputs"] = d["checkpoint"].astype(str).map(perception_setting)
+            ck = d["checkpoint"].astype(str)
+            d["inputs"] = ck.map({c: perception_setting(c) for c in ck.unique()})  # one meta.json read a checkpoint
             d["folder"] = folder
             frames.append(d)
     rows = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
@@ -698,7 +697,7 @@ def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> s
             lines += [f"_Left out: {len(wrong)} rows under `{NONPRIV_FOLDER}/` whose checkpoints "
                       f"({', '.join(sorted(set(wrong['checkpoint'].astype(str))))}) record the privileged inputs._", ""]
             rows = rows.drop(wrong.index)
-        rows.loc[rows["variant"] == "holistic", "inputs"] = "no slots (image + instruction)"
+        rows.loc[rows["variant"] == "holistic", "inputs"] = _NO_SLOTS
     cells: dict[tuple[str, str], dict[str, pd.DataFrame]] = {}
     for (v, inputs), d in (rows.groupby(["variant", "inputs"], sort=False) if len(rows) else []):
         cam = d[(d["axis"] == "camera") & d["level"].isin(ATTRIBUTION_CAMERA_LEVELS)]
@@ -728,13 +727,12 @@ def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> s
                     gains.append({"difference": f"privileged inputs, {v}", "inputs": f"privileged - {inp}",
                                   **{c: _gain(cells[(v, _PRIVILEGED)][c], cells[(v, inp)][c])
                                      for c in ("in distribution", "camera 1,3,5")}})
-        hol = [k for k in cells if k[0] == "holistic"]
+        hol = ("holistic", _NO_SLOTS)
         for inp in settings:
-            for h in hol:
-                if ("V2", inp) in cells:
-                    gains.append({"difference": "slot tokens: V2 - holistic", "inputs": inp,
-                                  **{c: _gain(cells[("V2", inp)][c], cells[h][c])
-                                     for c in ("in distribution", "camera 1,3,5")}})
+            if hol in cells and ("V2", inp) in cells:
+                gains.append({"difference": "slot tokens: V2 - holistic", "inputs": inp,
+                              **{c: _gain(cells[("V2", inp)][c], cells[hol][c])
+                                 for c in ("in distribution", "camera 1,3,5")}})
         lines += ["## Differences", ""]
         lines += ([markdown_table(pd.DataFrame(gains)), ""] if gains else
                   ["_No difference can be formed yet: it needs the same cells of two rows above (V0 and V2 with the "
@@ -791,8 +789,6 @@ def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("rep
     put("diagnostics.md", "Diagnostics", table_diagnostics(ro, dg, sw, [", ".join(n_ro), ", ".join(n_dg),
                                                                          ", ".join(n_sw)], results))
     put("latency.md", "Latency per action chunk", table_latency(lat, n_lat, results))
-    from .results import NONPRIV_FOLDER
-
     ro_np = load_results(results / NONPRIV_FOLDER)["rollouts"][0]
     put("attribution.md", "Attribution: OA constraint vs privileged inputs",
         table_attribution(ro, ro_np, results))

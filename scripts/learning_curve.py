@@ -45,7 +45,7 @@ def _sampler_axis(checkpoint: Path, scale: float) -> str:
     """The `axis` of a checkpoint's rows from A^0 ~ N(0, scale^2 I): 'none' where that is the checkpoint's own
     sampler (meta.json config.flow_noise), else the study tag `oawam eval --noise-pct` writes (noise0, noise100)."""
     own = _own_noise(checkpoint)
-    return "none" if own is not None and abs(float(own) - scale) < 1e-9 else f"noise{round(100 * scale)}"
+    return "none" if own is not None and abs(own - scale) < 1e-9 else f"noise{round(100 * scale)}"
 
 
 V0_PAPER = "V0, Euler from A^0 ~ N(0, I) (the paper's)"

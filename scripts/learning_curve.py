@@ -48,6 +48,13 @@ def _sampler_axis(checkpoint: Path, scale: float) -> str:
     return "none" if own is not None and abs(own - scale) < 1e-9 else f"noise{round(100 * scale)}"
 
 
+def _switched(checkpoint: Path) -> bool:
+    """Whether `oawam set-inference` changed the checkpoint's sampler (an `inference_changes` entry for flow_noise)."""
+    meta = checkpoint / "meta.json"
+    changes = json.loads(meta.read_text()).get("inference_changes", []) if meta.is_file() else []
+    return any(c.get("field") == "flow_noise" for c in changes)
+
+
 V0_PAPER = "V0, Euler from A^0 ~ N(0, I) (the paper's)"
 # (panel, curve, x, row file, checkpoint folder whose weights the rows must carry[, row axis, default "none"])
 POINTS = [
@@ -99,6 +106,10 @@ for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-p
             POINTS.append((REGEN0, f"{_v}, from A^0 = 0", _upd, _file, _ck, "none"))
         else:
             POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd, _file, _ck, _sampler_axis(_ck, 1.0)))
+        if _switched(_ck):  # switched to A^0 = 0 by `oawam set-inference` (2026-12-23: V0's and holistic's fifth
+            # cycles): the rows it ran from N(0, I) before the switch are a study now
+            POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd,
+                           R / f"studies/regen/eval_{_v}_x5_noise100_libero_object.csv", _ck, "noise100"))
 # the regen V0 with the two inference studies of the sampler (rows with axis noise0 / noise50)
 for _axis, _curve, _panel in (("noise0", NOISE0, REGEN0), ("noise50", NOISE50, REGEN)):
     for _k in range(1, _LITE.stage2_cycles + 1):

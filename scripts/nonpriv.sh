@@ -10,7 +10,8 @@
 # shared with V2 as in the shipped plan), then the cells: in distribution (10 tasks x init 0-9) and the camera
 # axis at levels 1, 3, 5 (10 tasks x init 0-4, 50 per level), from the preset's sampler (A^0 = 0). Non-privileged
 # rows go to data/results/regen/nonpriv/, the privileged family's camera cells (regen V0, V2, holistic) to its
-# own files in data/results/regen/; `oawam eval` skips the episodes a file already holds.
+# own files in data/results/regen/ (their in-distribution cells as well); `oawam eval` skips the episodes a file
+# already holds.
 # Cost on this 2-core host (measured 2026-12-21 to 12-23): the depth replay of the cache ~27 min on one core;
 # Stage 0 + Stage I + 5 x 2000 Stage-II updates ~90-125 min per variant under torchrun (0.51-0.75 s/update,
 # host-dependent); ~8 min per 100 successful in-distribution episodes with two workers, ~14 s of wall per
@@ -47,6 +48,8 @@ for v in V0 V2 holistic; do  # the privileged cells of the same table, from the 
          "A^0 = 0\"), then rerun this script (it skips what is done)" >&2
     exit 2
   fi
+  # in distribution too: regen V0's and holistic's rows from A^0 = 0 start empty after the switch of 2026-12-23
+  $OAWAM eval --checkpoint "$ck" --episodes 10 --tasks $TASKS --workers 2 --out "$RES/eval_${v}_libero_object.csv"
   $OAWAM eval --checkpoint "$ck" --axis camera --levels 1,3,5 --episodes 5 --tasks $TASKS --workers 2 \
     --out "$RES/eval_${v}_libero_object.csv"
 done

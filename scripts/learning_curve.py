@@ -12,6 +12,7 @@ Run: `.venv/bin/python scripts/learning_curve.py [--out docs/plots/learning_curv
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -34,11 +35,20 @@ REGEN0 = "Stage-II updates: the family retrained on today's demos (checkpoints/r
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
+@functools.cache
+def _meta(checkpoint: Path) -> dict | None:
+    """The checkpoint's meta.json (read once per checkpoint: the point lists and `_rows` ask it up to four times), None
+    where the checkpoint is not here. Plain JSON, so that drawing the plot does not import torch
+    (`checkpoint.read_meta` does)."""
+    meta = checkpoint / "meta.json"
+    return json.loads(meta.read_text()) if meta.is_file() else None
+
+
 def _own_noise(checkpoint: Path) -> float | None:
     """The checkpoint's own sampler scale (meta.json config.flow_noise; 1.0 where it predates the field), None
     where the checkpoint is not here."""
-    meta = checkpoint / "meta.json"
-    return float(json.loads(meta.read_text())["config"].get("flow_noise", 1.0)) if meta.is_file() else None
+    meta = _meta(checkpoint)
+    return None if meta is None else float(meta["config"].get("flow_noise", 1.0))
 
 
 def _sampler_axis(checkpoint: Path, scale: float) -> str:
@@ -50,9 +60,7 @@ def _sampler_axis(checkpoint: Path, scale: float) -> str:
 
 def _switched(checkpoint: Path) -> bool:
     """Whether `oawam set-inference` changed the checkpoint's sampler (an `inference_changes` entry for flow_noise)."""
-    meta = checkpoint / "meta.json"
-    changes = json.loads(meta.read_text()).get("inference_changes", []) if meta.is_file() else []
-    return any(c.get("field") == "flow_noise" for c in changes)
+    return any(c.get("field") == "flow_noise" for c in (_meta(checkpoint) or {}).get("inference_changes", []))
 
 
 V0_PAPER = "V0, Euler from A^0 ~ N(0, I) (the paper's)"
@@ -153,9 +161,9 @@ def _rows(path: Path, checkpoint: Path, axis: str = "none") -> pd.DataFrame | No
         return None
     df = pd.read_csv(path)
     df = df[(df["axis"] == axis) & (df["init_state"] < 10)]
-    meta = checkpoint / "meta.json"
-    if meta.is_file():  # rows of other weights (a file holding several runs) are not this point's
-        df = df[df["weights_sha256"] == json.loads(meta.read_text())["weights_sha256"]]
+    meta = _meta(checkpoint)
+    if meta is not None:  # rows of other weights (a file holding several runs) are not this point's
+        df = df[df["weights_sha256"] == meta["weights_sha256"]]
         if df.empty:  # e.g. an earlier recipe's rows of the same name: not this checkpoint's point
             return None
     if len(df) < 100 and not df.duplicated(["task", "init_state"]).any():  # an evaluation still running

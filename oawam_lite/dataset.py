@@ -288,6 +288,19 @@ def write_cache(cfg: Config, episodes: list[dict], out: Path | None = None, back
     return out
 
 
+def check_demo_origin(demo: dict, path, suite: str, preset: str) -> None:
+    """Refuse a demo file written for another suite or preset than the one being cached (both names in the error).
+
+    An attribute the file lacks (LIBERO's own hdf5 files have no `preset`) is not a mismatch."""
+    from .data import DatasetError
+
+    for what, made_for, wanted in (("suite", demo.get("suite", ""), suite), ("preset", demo.get("preset", ""), preset)):
+        if made_for and made_for != wanted:
+            raise DatasetError(path, f"data.attrs['{what}']", f"is {made_for!r}, but this cache is built for {what} "
+                                                              f"{wanted!r}: the file was written for another {what}; "
+                                                              f"move it out of {Path(path).parent}")
+
+
 def build_cache(cfg: Config, out: Path | None = None, vq=None, labels=None, max_episodes: int | None = None) -> Path:
     """Run frozen perception once over the preset's demos (all of cfg.suites) and cache it."""
     from .data import list_demos, read_demo
@@ -308,6 +321,7 @@ def build_cache(cfg: Config, out: Path | None = None, vq=None, labels=None, max_
             if max_episodes is not None and len(episodes) >= max_episodes:
                 break
             demo = read_demo(path, i)
+            check_demo_origin(demo, path, suite, cfg.name)
             task_id, _ = resolve_task(suite, demo["task_name"] or Path(path).name.replace("_demo.hdf5", ""))
             lead = settle_frames(demo["actions"])
             if cfg.pose_source == "camera":

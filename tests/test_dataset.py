@@ -279,3 +279,22 @@ def test_a_cache_serves_only_the_perception_inputs_it_was_built_with(cache, tmp_
         tmp_path / "data" / "cache" / "debug__pose_source-camera__slot_source-visible")
     with pytest.raises(FileNotFoundError, match="oawam cache --preset debug --set pose_source=camera`"):
         SampleDataset(cam, "train")
+
+
+@pytest.mark.parametrize("attr,value,wanted", [("suite", "libero_goal", "libero_object"), ("preset", "lite", "debug")])
+def test_build_cache_refuses_a_demo_file_of_another_suite_or_preset(tmp_path, monkeypatch, attr, value, wanted):
+    from oawam_lite.data import DatasetError, write_demo_file
+    from oawam_lite.dataset import build_cache
+    from oawam_lite.paths import demos_dir
+
+    monkeypatch.setenv("OAWAM_DATA", str(tmp_path))
+    cfg = get_config("debug")
+    task = "pick_up_the_ketchup_and_place_it_in_the_basket"
+    attrs = dict(macros_image_convention="upright", suite="libero_object", preset=cfg.name, task_name=task,
+                 instruction="pick up the ketchup and place it in the basket")
+    attrs[attr] = value  # written for another suite / preset, then copied into this preset's libero_object folder
+    write_demo_file(demos_dir(cfg.name, "libero_object") / f"{task}_demo.hdf5", [_demo_episode(cfg, 0)], attrs)
+    with pytest.raises(DatasetError) as err:
+        build_cache(cfg, vq=LiteVQ(cfg).eval(), labels=LabelEncoder(cfg, backend="learned"))
+    assert value in str(err.value) and wanted in str(err.value) and f"{task}_demo.hdf5" in str(err.value)
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob("index.json"))  # nothing half-written

@@ -117,7 +117,7 @@ for _v in ("V0", "holistic", "V1", "V2", "V3", "no-world", "no-compose", "mean-p
         if _switched(_ck):  # switched to A^0 = 0 by `oawam set-inference` (2026-12-23: V0's and holistic's fifth
             # cycles): the rows it ran from N(0, I) before the switch are a study now
             POINTS.append((REGEN, f"{_v}, from N(0, I)", _upd,
-                           R / f"studies/regen/eval_{_v}_x5_noise100_libero_object.csv", _ck, "noise100"))
+                           R / f"studies/regen/eval_{_v}_x{_k}_noise100_libero_object.csv", _ck, "noise100"))
 # the regen V0 with the two inference studies of the sampler (rows with axis noise0 / noise50)
 for _axis, _curve, _panel in (("noise0", NOISE0, REGEN0), ("noise50", NOISE50, REGEN)):
     for _k in range(1, _LITE.stage2_cycles + 1):

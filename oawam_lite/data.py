@@ -217,7 +217,7 @@ def read_demo(path: str | Path, i: int, require_extras: bool = True) -> dict:
     Keys: the LIBERO keys (actions, states, robot_states, rewards, dones), the obs keys
     (agentview_rgb, eye_in_hand_rgb, ee_states, gripper_states, joint_states and, when
     present, agentview_seg, object_poses), plus `object_names`, `seg_names` (lists),
-    `instruction`, `suite`, `preset`, `task_name` (str; '' if absent). Images are returned upright
+    `instruction`, `suite`, `task_name` (str; '' if absent). Images are returned upright
     whatever the file's `macros_image_convention`. `require_extras=False` accepts LIBERO's
     own files, which have no masks or poses.
     """
@@ -250,7 +250,6 @@ def read_demo(path: str | Path, i: int, require_extras: bool = True) -> dict:
     lang = info.get("language_instruction", "") if isinstance(info, dict) else ""
     out["instruction"] = str(dattrs.get("instruction", lang))
     out["suite"] = str(dattrs.get("suite", ""))
-    out["preset"] = str(dattrs.get("preset", ""))  # the kit's demos record it; LIBERO's own files do not
     out["task_name"] = str(dattrs.get("task_name", ""))
     validate_demo(out, path, pre, require_extras)
     return out

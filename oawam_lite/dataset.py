@@ -288,13 +288,14 @@ def write_cache(cfg: Config, episodes: list[dict], out: Path | None = None, back
     return out
 
 
-def check_demo_origin(demo: dict, path, suite: str, preset: str) -> None:
+def check_demo_origin(attrs: dict, path, suite: str, preset: str) -> None:
     """Refuse a demo file written for another suite or preset than the one being cached (both names in the error).
-
-    An attribute the file lacks (LIBERO's own hdf5 files have no `preset`) is not a mismatch."""
+    `attrs`: the file's `data` attributes (`data.file_attrs`). An attribute the file lacks (LIBERO's own hdf5 files
+    have no `preset`) is not a mismatch."""
     from .data import DatasetError
 
-    for what, made_for, wanted in (("suite", demo.get("suite", ""), suite), ("preset", demo.get("preset", ""), preset)):
+    for what, wanted in (("suite", suite), ("preset", preset)):
+        made_for = str(attrs.get(what, ""))
         if made_for and made_for != wanted:
             raise DatasetError(path, f"data.attrs['{what}']", f"is {made_for!r}, but this cache is built for {what} "
                                                               f"{wanted!r}: the file was written for another {what}; "
@@ -303,25 +304,29 @@ def check_demo_origin(demo: dict, path, suite: str, preset: str) -> None:
 
 def build_cache(cfg: Config, out: Path | None = None, vq=None, labels=None, max_episodes: int | None = None) -> Path:
     """Run frozen perception once over the preset's demos (all of cfg.suites) and cache it."""
-    from .data import list_demos, read_demo
+    from .data import file_attrs, list_demos, read_demo
     from .perception import EpisodePerception
     from .sim.env import resolve_task
     from .vq import load_vq
 
-    perception = EpisodePerception(cfg, vq if vq is not None else load_vq(cfg), labels)
-    print(f"[cache] backends: {perception.backend}")
-    episodes = []
-    depth_env = None  # pose_source="camera": one depth-rendering env of the current task (one per process)
+    by_suite = {}  # every suite's demos listed and each file's origin checked before any perception is spent
     for suite in cfg.suites:
         d = demos_dir(cfg.name, suite)
         if not d.exists():
             raise FileNotFoundError(f"no demos for suite {suite} at {d}; run `oawam demos --preset {cfg.name} "
                                     f"--suite {suite}` first")
-        for path, i in list_demos(d):
+        by_suite[suite] = list_demos(d)
+        for path in dict.fromkeys(p for p, _ in by_suite[suite]):
+            check_demo_origin(file_attrs(path), path, suite, cfg.name)
+    perception = EpisodePerception(cfg, vq if vq is not None else load_vq(cfg), labels)
+    print(f"[cache] backends: {perception.backend}")
+    episodes = []
+    depth_env = None  # pose_source="camera": one depth-rendering env of the current task (one per process)
+    for suite, demos in by_suite.items():
+        for path, i in demos:
             if max_episodes is not None and len(episodes) >= max_episodes:
                 break
             demo = read_demo(path, i)
-            check_demo_origin(demo, path, suite, cfg.name)
             task_id, _ = resolve_task(suite, demo["task_name"] or Path(path).name.replace("_demo.hdf5", ""))
             lead = settle_frames(demo["actions"])
             if cfg.pose_source == "camera":

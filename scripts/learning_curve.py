@@ -35,6 +35,8 @@ REGEN0 = "Stage-II updates: the family retrained on today's demos (checkpoints/r
 # the preset's chain (20 demos per task) after one and two cycles: a point of both panels
 PRESET_ROWS = {2000: R / "learning_curve/eval_V0_nopast_2000upd_libero_object.csv",
                4000: R / "studies/eval_V0_nopast_chain_4000upd_libero_object.csv"}
+
+
 @functools.cache
 def _meta(checkpoint: Path) -> dict | None:
     """The checkpoint's meta.json (read once per checkpoint: the point lists and `_rows` ask it up to four times), None

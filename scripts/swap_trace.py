@@ -12,14 +12,12 @@ rollout's queries.
     python scripts/swap_trace.py data/checkpoints/regen/lite_V0_stage2_x5 [...] --tasks 0,...,9 --inits 0
         --out data/results/studies/swap_trace_regen.csv
 
-Rows append; a (checkpoint, task, init) already in the file is skipped. Cost: ~17 s per pair (4 rollouts of 48
-steps) on one core.
+Rows append (`results.append_rows`); a (task, init) the file already holds for the same weights is skipped. Cost:
+~13 s per pair (4 rollouts of 48 steps) on one core (measured 2026-12-24, beside a two-worker evaluation).
 """
 from __future__ import annotations
 
 import argparse
-import csv
-import hashlib
 import time
 from pathlib import Path
 
@@ -61,23 +59,22 @@ def main() -> None:
     import torch
 
     from oawam_lite import evaluate as E
+    from oawam_lite.checkpoint import read_meta
     from oawam_lite.metrics import swap_cosine
+    from oawam_lite.results import _done_keys, append_rows
 
     torch.set_num_threads(1)
     out = Path(args.out)
-    done = set()
-    if out.exists():
-        with out.open() as f:
-            done = {(r["checkpoint"], int(r["task"]), int(r["init_state"])) for r in csv.DictReader(f)}
     tasks = [int(t) for t in args.tasks.split(",")]
     inits = [int(e) for e in args.inits.split(",")]
     for ck in args.checkpoints:
         policy = E._policy_for(ck)
         if not policy.cfg.use_slots:
             raise SystemExit(f"{ck}: the holistic variant has no addresses to swap")
-        sha = hashlib.sha256((Path(ck) / "model.safetensors").read_bytes()).hexdigest()
+        sha = read_meta(ck)["weights_sha256"]
+        done = _done_keys(out, sha, COLUMNS, ("task", "init_state"))
         for task in tasks:
-            todo = [e for e in inits if (ck, task, e) not in done]
+            todo = [e for e in inits if (str(task), str(e)) not in done]
             if not todo:
                 continue
             env = E._make_env("libero_object", task, policy.cfg, "none", 0, 0)
@@ -109,13 +106,7 @@ def main() -> None:
                                          init_state=e, seed=s, target_name=names[i], partner_name=names[j],
                                          condition=cond, cosine=round(cos, 4), residual_cm=round(100 * rn, 3),
                                          r0_target=round(mi, 4), r0_partner=round(mj, 4), queries=q))
-                    new = not out.exists()
-                    out.parent.mkdir(parents=True, exist_ok=True)
-                    with out.open("a", newline="") as f:
-                        w = csv.DictWriter(f, fieldnames=COLUMNS)
-                        if new:
-                            w.writeheader()
-                        w.writerows(rows)
+                    append_rows(out, rows, COLUMNS)
                     print(f"[swap-trace] {policy.variant} task {task} init {e}: " + "; ".join(
                         f"{r['condition']} cos {r['cosine']:+.2f} res {r['residual_cm']:.1f} cm r0 on partner "
                         f"{r['r0_partner']:.2f}" for r in rows[1:]) + f" ({time.time() - t0:.0f} s)", flush=True)

@@ -94,13 +94,47 @@ def shipped_results(preset: str, results: Path) -> None:
                     "--out", str(results / f"latency_{preset}.csv")], check=True, env=env)
 
 
+PLAN_FOLDER = "regen"  # the evaluation plan's rows: `oawam eval-plan full --results data/results/regen` (docs/evaluation.md)
+
+
+def plan_results(results: Path, latency: Path | None = None) -> Path | None:
+    """Copy the evaluation plan's rows (`data/results/regen/`, the family every variant was retrained in) into
+    `results`, with the latency rows this report just measured (`latency`: the same lite preset); None where the
+    plan has no rows on this machine."""
+    from .paths import results_dir
+    from .results import NOT_SHIPPED_FOLDERS
+
+    src = results_dir() / PLAN_FOLDER
+    if not any(src.glob("eval_*.csv")):
+        return None
+    if results.exists():
+        shutil.rmtree(results)
+    shutil.copytree(src, results, ignore=shutil.ignore_patterns(*NOT_SHIPPED_FOLDERS))
+    if latency is not None and latency.exists():
+        shutil.copy2(latency, results / latency.name)
+    return results
+
+
 def reproduction_check(out: Path, n: int) -> tuple[int, int]:
-    """Re-run `n` sampled shipped episodes from the shipped checkpoints (oawam_lite.reproduce); write
-    `reproduction.md` / `.csv` into `out`; return (matches, n re-run)."""
+    """Re-run `n` sampled shipped episodes of the first set (`data/results/`) and `n` of the evaluation plan
+    (`data/results/regen/`) from the shipped checkpoints (oawam_lite.reproduce); write `reproduction.md` / `.csv`
+    into `out` (the plan's rows named by their path under data/results/); return (matches, n re-run)."""
+    import pandas as pd
+
     from .paths import results_dir
     from .reproduce import markdown, reproduce
 
-    df = reproduce(results_dir(), n=n, out_csv=out / "reproduction.csv")
+    frames = []
+    for prefix, folder in (("", results_dir()), (f"{PLAN_FOLDER}/", results_dir() / PLAN_FOLDER)):
+        if prefix and not any(folder.glob("eval_*.csv")):
+            continue
+        part = out / f"reproduction_{prefix.strip('/') or 'first_set'}.csv"
+        df = reproduce(folder, n=n, out_csv=part)
+        df["source_file"] = prefix + df["source_file"].astype(str)
+        part.unlink(missing_ok=True)
+        frames.append(df)
+    df = pd.concat(frames, ignore_index=True)
+    df.to_csv(out / "reproduction.csv", index=False)
     (out / "reproduction.md").write_text(markdown(df))
     return int((df["status"] == "match").sum()), len(df)
 
@@ -164,19 +198,30 @@ def main_job(preset: str = "lite", from_scratch: bool = False, notebooks_preset:
     if n_repro > 0:
         k, n = reproduction_check(out, n_repro)
         index += [f"**Reproduction check:** {k} of {n} shipped episodes, re-run just now from the shipped "
-                  "checkpoints (a seeded sample across variants and axes), match their rows exactly: "
+                  "checkpoints (a seeded sample across variants and axes, half from the first set, half from the evaluation "
+                  "plan), match their rows exactly: "
                   "[reproduction.md](reproduction.md) lists every re-run row.", ""]
     else:
         index += ["_Reproduction check skipped (OAWAM_REPORT_REPRODUCE=0)._", ""]
-    sections = []
-    try:
-        from .tables import write_tables  # the kit's measured tables (evaluation issue)
+    from .tables import write_tables
 
-        sections += write_tables(results=results, out_dir=out)
-    except ImportError:
-        index += ["_Measured tables: not available yet (the evaluation module has not landed)._", ""]
+    sections = write_tables(results=results, out_dir=out)
+    index += ["## The first set (data/results/)", "",
+              "The shipped V0 and holistic of the first training (the LIBERO protocol, 500 episodes each) and their "
+              "perturbed cells.", ""]
     for title, rel in sections:
         index.append(f"- [{title}]({rel})")
+    plan = plan_results(out / "plan" / "results", latency=results / f"latency_{preset}.csv")
+    index += ["", "## The evaluation plan (data/results/regen/)", ""]
+    if plan is None:
+        index += ["_No rows of the plan on this machine (`oawam eval-plan full --results data/results/regen "
+                  "--checkpoints data/checkpoints/regen` writes them)._", ""]
+    else:
+        index += ["Every variant retrained in one family (data/checkpoints/regen/) and evaluated by `oawam eval-plan "
+                  "full`: in distribution, the camera axis at levels 1-5, the six other axes at level 3, swap binding "
+                  "and diagnostics, at the episode counts of docs/evaluation.md (\"The regen family's plan\"). "
+                  "These are the tables that can tell the variants apart.", ""]
+        index += [f"- [{title}](plan/{rel})" for title, rel in write_tables(results=plan, out_dir=out / "plan")]
     index.append(f"- [The paper's tables]({_write_paper_tables(out).name})")
     override = notebooks_preset or os.environ.get("OAWAM_REPORT_NB_PRESET") or None
     nbs = execute_notebooks(out / "notebooks", preset, override=override)

@@ -6,3 +6,35 @@ from oawam_lite.report import notebook_preset
 def test_report_executes_05_to_08_with_its_preset_and_00_to_04_reduced():
     assert [notebook_preset(f"0{i}_x.ipynb", "lite") for i in range(9)] == ["debug"] * 5 + ["lite"] * 4
     assert notebook_preset("07_x.ipynb", "lite", override="debug") == "debug"  # OAWAM_REPORT_NB_PRESET
+
+
+def test_plan_rows_are_copied_with_the_reports_latency_and_without_unshipped_folders(tmp_path, monkeypatch):
+    from oawam_lite.report import plan_results
+
+    monkeypatch.setenv("OAWAM_DATA", str(tmp_path / "data"))
+    assert plan_results(tmp_path / "out") is None  # no plan on this machine: the report says so
+    plan = tmp_path / "data" / "results" / "regen"
+    (plan / "studies").mkdir(parents=True)
+    (plan / "eval_V0_libero_object.csv").write_text("variant,episode,success\nV0,0,True\n")
+    (plan / "studies" / "eval_V0_libero_object.csv").write_text("variant,episode,success\nV0,0,False\n")
+    lat = tmp_path / "latency_lite.csv"
+    lat.write_text("preset,ms\nlite,1.0\n")
+    got = plan_results(tmp_path / "out", latency=lat)
+    assert sorted(p.name for p in got.rglob("*.csv")) == ["eval_V0_libero_object.csv", "latency_lite.csv"]
+    assert (got / "eval_V0_libero_object.csv").read_text() == (plan / "eval_V0_libero_object.csv").read_text()
+
+
+def test_the_shipped_plan_renders_every_variant_in_table_a1(tmp_path):
+    """The plan's rows (data/results/regen/) name all four OA variants, so A1 shows a row for each from them."""
+    from oawam_lite.report import plan_results
+    from oawam_lite.tables import write_tables
+
+    plan = plan_results(tmp_path / "results")
+    if plan is None:
+        import pytest
+
+        pytest.skip("no plan rows in data/results/regen/")
+    write_tables(results=plan, out_dir=tmp_path)
+    a1 = (tmp_path / "tables" / "a1_oa_factorial.md").read_text()
+    for v in ("V0", "V1", "V2", "V3"):
+        assert any(line.startswith(f"| {v}") and "/" in line for line in a1.splitlines()), (v, a1)

@@ -55,6 +55,7 @@ class ExpertParams:
     # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
     # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
     push_flat: bool = False
+    push_stall_steps: int = 20  # a push that moved the object < 5 mm in this many steps re-approaches at another contact
     # put things "in" a roofed region through its open side (`insert_side`: libero_10 9, the microwave). It did not
     # work before `widen_door` (seed 10000, 0/2 traces, 2026-12-21: the open door at -1.31 rad leant into the approach
     # and left the 20 cm-long hand a ~1 cm corridor); with the door pushed open to -1.84 rad first, 10/10 on seeds
@@ -1213,6 +1214,7 @@ class ScriptedExpert:
         goal, half = site_box(env, target, self.p.site_sizes) if goal_box is None else goal_box
         self.phase = f"push {obj}"
         resets, contact, z_push, d = -1, None, None, np.zeros(2)
+        stalled, last, since = None, None, 0  # the contact that stalled; the object's centre `since` steps ago
         for _ in range(max_steps):
             pts = object_points(env, obj)
             c, z1 = xy_frame(pts)[0], pts[:, 2].max()
@@ -1222,17 +1224,23 @@ class ScriptedExpert:
             d = e / max(np.linalg.norm(e), 1e-6)
             rel = self.ee()[:2] - c
             lateral = np.linalg.norm(rel - d * np.dot(rel, d))
+            since += 1
+            if since >= self.p.push_stall_steps:  # pushing without moving it (jammed, tipping): try the other contact
+                if contact is not None and np.linalg.norm(c - last) < 0.005:
+                    stalled, contact = (contact, turn), None
+                last, since = c, 0
             if contact is None or lateral > 0.035 or np.dot(rel, d) > contact + 0.02:
                 resets += 1
                 if resets > 2:
                     self.failed_reason = f"lost {obj} while pushing it (3 approaches)"
                     return
-                contact, z_push, turn = self._push_contact(obj, pts, c, d)
+                contact, z_push, turn = self._push_contact(obj, pts, c, d, avoid=stalled)
                 start = c + d * (contact - 0.02)
                 yaw = float(np.arctan2(d[1], d[0])) + turn
                 yield from self.move(np.r_[self.ee()[:2], max(self.ee()[2], z1 + 0.05)], None, CLOSE, max_steps=20)
                 yield from self.travel(np.r_[start, z1 + 0.05], yaw, CLOSE)
                 yield from self.move(np.r_[start, z_push], yaw, CLOSE, vmax=0.5, max_steps=40)
+                last, since = xy_frame(object_points(env, obj))[0], 0
                 continue
             yaw = float(np.arctan2(d[1], d[0])) + turn
             yield self._action(np.r_[c + d * (contact + 0.025), z_push - 0.01], yaw, CLOSE, 0.5)
@@ -1243,11 +1251,13 @@ class ScriptedExpert:
         yield from self.move(np.r_[ee[:2] - d * 0.03, ee[2]], None, CLOSE, max_steps=15)
         yield from self.move(np.r_[self.ee()[:2], ee[2] + 0.08], None, OPEN, max_steps=20)
 
-    def _push_contact(self, obj: str, pts: np.ndarray, c, d) -> tuple[float, float, float]:
+    def _push_contact(self, obj: str, pts: np.ndarray, c, d, avoid=None) -> tuple[float, float, float]:
         """How to push `obj` (points `pts`, centre `c`) along `d`: (signed distance along `d` from its centre to
         the pusher's grip site at contact, grip-site height, finger-axis angle to `d`). Contacts: behind its back
         edge, or inside its front rim (fingers down inside a plate); finger axis across the push or along it. The
-        candidate whose hand clears the scene best there wins; the first listed on a tie (outside, across)."""
+        candidate whose hand clears the scene best there wins; the first listed on a tie (outside, across). `avoid`
+        ((distance, angle) of a contact that stalled): another contact where there is one (same distance: its other
+        finger-axis angle)."""
         z0, z1 = pts[:, 2].min(), pts[:, 2].max()
         proj = (pts[:, :2] - c) @ d
         side = np.abs((pts[:, :2] - c) @ np.array([-d[1], d[0]]))
@@ -1263,6 +1273,8 @@ class ScriptedExpert:
         best, best_clear = None, -1.0
         for s, z in contacts:
             for turn in (np.pi / 2, 0.0):
+                if avoid is not None and abs(s - avoid[0]) < 1e-6 and (len(contacts) > 1 or abs(turn - avoid[1]) < 1e-6):
+                    continue
                 yaw = float(np.arctan2(d[1], d[0])) + turn
                 clear = min(obst.clearance(self.hand_points(np.r_[c + d * (s - 0.02), z], yaw)), 0.01)
                 if clear > best_clear + 1e-9:

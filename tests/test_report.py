@@ -24,16 +24,16 @@ def test_plan_rows_are_copied_with_the_reports_latency_and_without_unshipped_fol
     assert (got / "eval_V0_libero_object.csv").read_text() == (plan / "eval_V0_libero_object.csv").read_text()
 
 
-def test_the_shipped_plan_renders_every_variant_in_table_a1(tmp_path):
-    """The plan's rows (data/results/regen/) name all four OA variants, so A1 shows a row for each from them."""
+def test_the_shipped_plan_renders_every_variant_in_table_a1(tmp_path, monkeypatch):
+    """The plan's shipped rows (data/results/regen/, read only: the copy goes to tmp_path) name all four OA
+    variants, so A1 shows a measured row for each."""
+    from oawam_lite.paths import REPO
     from oawam_lite.report import plan_results
     from oawam_lite.tables import write_tables
 
+    monkeypatch.setenv("OAWAM_DATA", str(REPO / "data"))  # the test run's own data root holds no shipped rows
     plan = plan_results(tmp_path / "results")
-    if plan is None:
-        import pytest
-
-        pytest.skip("no plan rows in data/results/regen/")
+    assert plan is not None, "no plan rows in data/results/regen/"
     write_tables(results=plan, out_dir=tmp_path)
     a1 = (tmp_path / "tables" / "a1_oa_factorial.md").read_text()
     for v in ("V0", "V1", "V2", "V3"):

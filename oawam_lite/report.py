@@ -115,16 +115,16 @@ def plan_results(results: Path, latency: Path | None = None) -> Path | None:
     return results
 
 
-def reproduction_check(out: Path, n: int) -> tuple[int, int]:
+def reproduction_check(out: Path, n: int) -> dict[str, tuple[int, int]]:
     """Re-run `n` sampled shipped episodes of the first set (`data/results/`) and `n` of the evaluation plan
     (`data/results/regen/`) from the shipped checkpoints (oawam_lite.reproduce); write `reproduction.md` / `.csv`
-    into `out` (the plan's rows named by their path under data/results/); return (matches, n re-run)."""
+    into `out` (the plan's rows named by their path under data/results/); return {family: (matches, n re-run)}."""
     import pandas as pd
 
     from .paths import results_dir
     from .reproduce import markdown, reproduce
 
-    frames = []
+    frames, counts = [], {}
     for prefix, folder in (("", results_dir()), (f"{PLAN_FOLDER}/", results_dir() / PLAN_FOLDER)):
         if prefix and not any(folder.glob("eval_*.csv")):
             continue
@@ -133,10 +133,11 @@ def reproduction_check(out: Path, n: int) -> tuple[int, int]:
         df["source_file"] = prefix + df["source_file"].astype(str)
         part.unlink(missing_ok=True)
         frames.append(df)
+        counts["the evaluation plan" if prefix else "the first set"] = (int((df["status"] == "match").sum()), len(df))
     df = pd.concat(frames, ignore_index=True)
     df.to_csv(out / "reproduction.csv", index=False)
     (out / "reproduction.md").write_text(markdown(df))
-    return int((df["status"] == "match").sum()), len(df)
+    return counts
 
 
 RUN_TIMES = REPO / "notebooks" / "run_times.csv"  # measured wall time per notebook and mode (first cells cite it)
@@ -196,11 +197,12 @@ def main_job(preset: str = "lite", from_scratch: bool = False, notebooks_preset:
              "as the paper's. Episode counts and 95% intervals are in each table; how the rows were made is in "
              "docs/evaluation.md and docs/training.md.", ""]
     if n_repro > 0:
-        k, n = reproduction_check(out, n_repro)
-        index += [f"**Reproduction check:** {k} of {n} shipped episodes, re-run just now from the shipped "
-                  "checkpoints (a seeded sample across variants and axes, half from the first set, half from the evaluation "
-                  "plan), match their rows exactly: "
-                  "[reproduction.md](reproduction.md) lists every re-run row.", ""]
+        per = reproduction_check(out, n_repro)
+        said = "; ".join(f"{k} of {n} of {family}" for family, (k, n) in per.items())
+        index += [f"**Reproduction check:** shipped episodes re-run just now from the shipped checkpoints (a seeded "
+                  f"sample across variants and axes of each family) that match their rows exactly: {said}. "
+                  "[reproduction.md](reproduction.md) lists every re-run row; docs/evaluation.md says what is known of "
+                  "the rows that do not match.", ""]
     else:
         index += ["_Reproduction check skipped (OAWAM_REPORT_REPRODUCE=0)._", ""]
     from .tables import write_tables
@@ -219,8 +221,8 @@ def main_job(preset: str = "lite", from_scratch: bool = False, notebooks_preset:
     else:
         index += ["Every variant retrained in one family (data/checkpoints/regen/) and evaluated by `oawam eval-plan "
                   "full`: in distribution, the camera axis at levels 1-5, the six other axes at level 3, swap binding "
-                  "and diagnostics, at the episode counts of docs/evaluation.md (\"The regen family's plan\"). "
-                  "These are the tables that can tell the variants apart.", ""]
+                  "and diagnostics, at the episode counts of docs/evaluation.md (\"The regen family's plan\"), which says "
+                  "where these counts tell the variants apart and where they do not.", ""]
         index += [f"- [{title}](plan/{rel})" for title, rel in write_tables(results=plan, out_dir=out / "plan")]
     index.append(f"- [The paper's tables]({_write_paper_tables(out).name})")
     override = notebooks_preset or os.environ.get("OAWAM_REPORT_NB_PRESET") or None

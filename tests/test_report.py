@@ -25,8 +25,8 @@ def test_plan_rows_are_copied_with_the_reports_latency_and_without_unshipped_fol
 
 
 def test_the_shipped_plan_renders_every_variant_in_table_a1(tmp_path, monkeypatch):
-    """The plan's shipped rows (data/results/regen/, read only: the copy goes to tmp_path) name all four OA
-    variants, so A1 shows a measured row for each."""
+    """The plan's shipped rows (data/results/regen/, read only: the copy goes to tmp_path) hold in-distribution
+    episodes of all four OA variants, so A1's LIBERO column is measured (a rate with its n) for each."""
     from oawam_lite.paths import REPO
     from oawam_lite.report import plan_results
     from oawam_lite.tables import write_tables
@@ -36,5 +36,9 @@ def test_the_shipped_plan_renders_every_variant_in_table_a1(tmp_path, monkeypatc
     assert plan is not None, "no plan rows in data/results/regen/"
     write_tables(results=plan, out_dir=tmp_path)
     a1 = (tmp_path / "tables" / "a1_oa_factorial.md").read_text()
+    rows = [line.split("|")[1:-1] for line in a1.splitlines() if line.startswith("| V")]
+    head = next(line.split("|")[1:-1] for line in a1.splitlines() if line.startswith("| variant"))
+    col = [c.strip() for c in head].index("libero")
     for v in ("V0", "V1", "V2", "V3"):
-        assert any(line.startswith(f"| {v}") and "/" in line for line in a1.splitlines()), (v, a1)
+        cells = [r[col] for r in rows if r[0].strip() == v]
+        assert cells and " n=" in cells[0], (v, a1)

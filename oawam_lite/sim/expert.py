@@ -53,7 +53,8 @@ class ExpertParams:
     tol: float = 0.008  # position tolerance of a waypoint
     max_wait: int = 60  # step cap of one waypoint
     # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
-    # it does not work yet (libero_goal 5, seeds 10000-10003: 0/4 pushed vs 2/4 carried; the plate tips and jams)
+    # it does worse (libero_goal 5, seeds 10000-10019, 2026-12-24: 9/20 pushed vs 13/20 carried; the straight push
+    # line shoves the neighbours, docs/simulator.md)
     push_flat: bool = False
     push_stall_steps: int = 20  # a push that moved the object < 5 mm in this many steps re-approaches at another contact
     # put things "in" a roofed region through its open side (`insert_side`: libero_10 9, the microwave). It did not
@@ -1214,7 +1215,7 @@ class ScriptedExpert:
         goal, half = site_box(env, target, self.p.site_sizes) if goal_box is None else goal_box
         self.phase = f"push {obj}"
         resets, contact, z_push, d = -1, None, None, np.zeros(2)
-        stalled, last, since = None, None, 0  # the contact that stalled; the object's centre `since` steps ago
+        stalled, last, since, turn = None, None, 0, 0.0  # the contact that stalled; the object's centre `since` steps ago
         for _ in range(max_steps):
             pts = object_points(env, obj)
             c, z1 = xy_frame(pts)[0], pts[:, 2].max()

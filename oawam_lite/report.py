@@ -79,15 +79,21 @@ def execute_notebooks(out: Path, preset: str, timeout: int = 1800, override: str
     return done
 
 
+def _copy_rows(src: Path, dst: Path) -> None:
+    """Replace `dst` with a copy of the result rows under `src`, the folders of `results.NOT_SHIPPED_FOLDERS` left out."""
+    from .results import NOT_SHIPPED_FOLDERS
+
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(*NOT_SHIPPED_FOLDERS))
+
+
 def shipped_results(preset: str, results: Path) -> None:
     """Copy the shipped result rows (`data/results/`, folders of `results.NOT_SHIPPED_FOLDERS` left out) into `results`
     and measure the latency bench there: the rows every table of this report reads."""
     from .paths import results_dir
-    from .results import NOT_SHIPPED_FOLDERS
 
-    if results.exists():
-        shutil.rmtree(results)
-    shutil.copytree(results_dir(), results, ignore=shutil.ignore_patterns(*NOT_SHIPPED_FOLDERS))
+    _copy_rows(results_dir(), results)
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
                PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "egl"), LP_NUM_THREADS="1")
     subprocess.run([sys.executable, str(REPO / "bench" / "bench_latency.py"), "--preset", preset,
@@ -97,19 +103,22 @@ def shipped_results(preset: str, results: Path) -> None:
 PLAN_FOLDER = "regen"  # the evaluation plan's rows: `oawam eval-plan full --results data/results/regen` (docs/evaluation.md)
 
 
+def _plan_folder() -> Path | None:
+    """`data/results/regen/` where it holds rollout rows, else None."""
+    from .paths import results_dir
+
+    src = results_dir() / PLAN_FOLDER
+    return src if any(src.glob("eval_*.csv")) else None
+
+
 def plan_results(results: Path, latency: Path | None = None) -> Path | None:
     """Copy the evaluation plan's rows (`data/results/regen/`, the family every variant was retrained in) into
     `results`, with the latency rows this report just measured (`latency`: the same lite preset); None where the
     plan has no rows on this machine."""
-    from .paths import results_dir
-    from .results import NOT_SHIPPED_FOLDERS
-
-    src = results_dir() / PLAN_FOLDER
-    if not any(src.glob("eval_*.csv")):
+    src = _plan_folder()
+    if src is None:
         return None
-    if results.exists():
-        shutil.rmtree(results)
-    shutil.copytree(src, results, ignore=shutil.ignore_patterns(*NOT_SHIPPED_FOLDERS))
+    _copy_rows(src, results)
     if latency is not None and latency.exists():
         shutil.copy2(latency, results / latency.name)
     return results
@@ -125,8 +134,8 @@ def reproduction_check(out: Path, n: int) -> dict[str, tuple[int, int]]:
     from .reproduce import markdown, reproduce
 
     frames, counts = [], {}
-    for prefix, folder in (("", results_dir()), (f"{PLAN_FOLDER}/", results_dir() / PLAN_FOLDER)):
-        if prefix and not any(folder.glob("eval_*.csv")):
+    for prefix, folder in (("", results_dir()), (f"{PLAN_FOLDER}/", _plan_folder())):
+        if folder is None:
             continue
         part = out / f"reproduction_{prefix.strip('/') or 'first_set'}.csv"
         df = reproduce(folder, n=n, out_csv=part)

@@ -6,6 +6,8 @@ Run: `oawam bench env` or `.venv/bin/python bench/bench_env.py [--steps 30] [--s
 `--episode [--checkpoint data/checkpoints/lite_V0_stage2]`: the episode as `oawam eval` runs it (lazy
 rendering), profiled into physics (env steps), renders, perception and the model, then the same actions
 replayed in a fresh env with every camera off (physics only); prints episode / physics-only.
+The env leaves out of each render the geoms outside the camera's view (`LiberoEnv.view_culling`, the same
+pixels); `--no-view-culling` adds the same episode with every geom drawn.
 `--mesh-grid K` adds the same measurements with the visual meshes on a K mm grid
 (`sim.env.simplify_visual_meshes`): a third row of ms/step, and a second profiled episode (the policy may act
 differently on the changed pixels, so each episode's physics is replayed from its own actions).
@@ -58,9 +60,13 @@ def _timed(obj, name: str, acc: dict, key: str, record: list | None = None):
     return fn
 
 
-def episode_profile(checkpoint: str, suite: str, task: int, init_state: int,
-                    mesh_grid_mm: int | None = None) -> tuple[float, float]:
-    """Profile one episode (printed); returns (episode wall, the same actions' physics alone) in seconds."""
+def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mesh_grid_mm: int | None = None,
+                    view_culling: bool = True, repeat: int = 1) -> tuple[float, float, np.ndarray]:
+    """Profile one episode (printed); returns (episode wall, the same actions' physics alone) in seconds and
+    the episode's actions.
+    `view_culling=False` draws every geom in every render (`LiberoEnv.view_culling`; the same pixels).
+    `repeat`: the episode and its physics replay each run that many times, each in a fresh env, and the fastest
+    of each counts (this host is shared: the minimum is the least disturbed run); the profile is the fastest run's."""
     import torch
 
     from oawam_lite import evaluate as ev
@@ -69,49 +75,68 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int,
 
     torch.set_num_threads(1)
     policy = load_policy(checkpoint)
-    env = ev._make_env(suite, task, policy.cfg, "none", 0, 0, mesh_grid_mm)
+    seed = ev.episode_seed(0, suite, task, "none", 0, init_state)
     acc: dict[str, float] = {}
     actions: list[np.ndarray] = []
-    seed = ev.episode_seed(0, suite, task, "none", 0, init_state)
+    runs = []  # (wall, profile, result, cull counts, actions) per repetition
+    render = _timed(ev, "_render_now", acc, "render (agentview RGB + segmentation, on the T frames a query reads)")
     try:
-        _timed(env, "step", acc, "physics (env.step, cameras off)")
-        render = _timed(ev, "_render_now", acc, "render (agentview RGB + segmentation, on the T frames a query reads)")
         _timed(policy.perception, "frames", acc, "perception (VQ tokens, masks, slot features)")
         _timed(policy.perception, "reset", acc, "perception reset (labels, roles, addresses at t=0)")
         _timed(policy, "query", acc, "query")
         _timed(policy, "select_action", acc, "select", record=actions)
-        t0 = time.perf_counter()
-        r = ev.run_episode(env, policy, suite, task, init_state, seed, SUITE_MAX_STEPS[suite])
-        wall = time.perf_counter() - t0
+        for _ in range(max(1, repeat)):
+            acc.clear()
+            actions.clear()
+            env = ev._make_env(suite, task, policy.cfg, "none", 0, 0, mesh_grid_mm)
+            try:
+                env.view_culling = view_culling
+                _timed(env, "step", acc, "physics (env.step, cameras off)")
+                t0 = time.perf_counter()
+                r = ev.run_episode(env, policy, suite, task, init_state, seed, SUITE_MAX_STEPS[suite])
+                wall = time.perf_counter() - t0
+                runs.append((wall, dict(acc), r, dict(env.cull_stats), list(actions)))
+            finally:
+                env.close()
     finally:
         ev._render_now = render
-        env.close()
+    wall, acc, r, cull, actions = min(runs, key=lambda x: x[0])
+    if len({x[2]["steps"] for x in runs}) > 1:
+        print(f"  note: the repetitions ran {[x[2]['steps'] for x in runs]} steps (each in a fresh env)")
     # the same episode's physics alone: a fresh env, cameras off, the same settle steps and actions
-    env = ev._make_env(suite, task, policy.cfg, "none", 0, 0)
-    try:
-        env.reset(init_state=init_state)
-        env.sim.data.qacc_warmstart[:] = 0
-        ev._render_off(env)
-        t0 = time.perf_counter()
-        for _ in range(ev.SETTLE_STEPS):
-            env.step(ev.NOOP)
-        for a in actions:
-            env.step(a)
-        physics = time.perf_counter() - t0
-    finally:
-        env.close()
+    physics_runs = []
+    for _ in range(max(1, repeat)):
+        env = ev._make_env(suite, task, policy.cfg, "none", 0, 0)
+        try:
+            env.reset(init_state=init_state)
+            env.sim.data.qacc_warmstart[:] = 0
+            ev._render_off(env)
+            t0 = time.perf_counter()
+            for _ in range(ev.SETTLE_STEPS):
+                env.step(ev.NOOP)
+            for a in actions:
+                env.step(a)
+            physics_runs.append(time.perf_counter() - t0)
+        finally:
+            env.close()
+    physics = min(physics_runs)
     model = acc.pop("query") - acc.get("perception (VQ tokens, masks, slot features)", 0.0)
     acc["model (sequence build, trunk, Euler head)"] = model
     acc.pop("select")
     grid = f"visual meshes on a {mesh_grid_mm} mm grid" if mesh_grid_mm else "LIBERO's meshes"
+    culled = (f"view culling on: {cull['culled']:,} of {cull['triangles']:,} mesh triangles left out "
+              f"({100 * cull['culled'] / max(cull['triangles'], 1):.1f}%) over {cull['renders']} renders"
+              if view_culling else "view culling off: every geom drawn")
     print(f"{suite} task {task} init state {init_state}: {r['steps']} steps, success {r['success']}, "
-          f"checkpoint {checkpoint}, {grid}")
+          f"checkpoint {checkpoint}, {grid}; {culled}")
     for k, v in acc.items():
         print(f"  {k:<66} {v:7.2f} s  {100 * v / wall:5.1f}%")
     print(f"  {'other (queue, bookkeeping)':<66} {wall - sum(acc.values()):7.2f} s")
+    each = "" if len(runs) == 1 else (f" (fastest of {len(runs)}: episodes {', '.join(f'{x[0]:.2f}' for x in runs)}; "
+                                      f"physics {', '.join(f'{x:.2f}' for x in physics_runs)})")
     print(f"episode wall {wall:.2f} s; the same episode's physics alone {physics:.2f} s; "
-          f"ratio episode / physics-only: {wall / physics:.2f}x")
-    return wall, physics
+          f"ratio episode / physics-only: {wall / physics:.2f}x{each}")
+    return wall, physics, np.stack(actions)
 
 
 def main() -> None:
@@ -124,14 +149,26 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="data/checkpoints/lite_V0_stage2")
     ap.add_argument("--init-state", type=int, default=0)
     ap.add_argument("--mesh-grid", type=int, default=None, help="also measure the visual meshes on a K mm grid")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="--episode: run the episode and its physics replay K times each and keep the fastest")
+    ap.add_argument("--no-view-culling", action="store_true",
+                    help="also profile the same episode with every geom drawn (LiberoEnv.view_culling off)")
     a, _ = ap.parse_known_args()  # `oawam bench env` passes its own argv through
     if a.episode:
-        rows = [("LIBERO's meshes", *episode_profile(a.checkpoint, a.suite, a.task, a.init_state))]
+        prof = dict(checkpoint=a.checkpoint, suite=a.suite, task=a.task, init_state=a.init_state, repeat=a.repeat)
+        rows = [("LIBERO's meshes", *episode_profile(**prof))]
+        if a.no_view_culling:  # the same pixels, so the same actions: the cost of drawing what is out of view
+            rows.append(("LIBERO's meshes, no culling", *episode_profile(**prof, view_culling=False)))
         if a.mesh_grid:
-            rows.append((f"meshes on a {a.mesh_grid} mm grid",
-                         *episode_profile(a.checkpoint, a.suite, a.task, a.init_state, a.mesh_grid)))
-            for name, wall, physics in rows:
-                print(f"{name:<28} episode {wall:6.2f} s, physics alone {physics:6.2f} s: {wall / physics:.2f}x")
+            rows.append((f"meshes on a {a.mesh_grid} mm grid", *episode_profile(**prof, mesh_grid_mm=a.mesh_grid)))
+        if len(rows) > 1:
+            # settings whose episodes took the same actions share one physics-alone time: the fastest replay of all
+            for name, wall, _, acts in rows:
+                same = [p for _, _, p, b in rows if b.shape == acts.shape and np.array_equal(b, acts)]
+                shared = min(same)
+                print(f"{name:<28} episode {wall:6.2f} s, physics alone {shared:6.2f} s: {wall / shared:.2f}x"
+                      + (f" (the fastest physics replay of the {len(same)} settings with the same actions)"
+                         if len(same) > 1 else ""))
         return
     default = ms_per_step(False, a.steps, a.size, a.suite, a.task)
     fast = ms_per_step(True, a.steps, a.size, a.suite, a.task)

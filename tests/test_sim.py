@@ -222,6 +222,41 @@ def test_mesh_grid_changes_the_render_only():
         get_config("lite", mesh_grid_mm=-1.0)
 
 
+@pytest.mark.sim
+def test_view_culling_leaves_every_pixel_mask_and_depth_as_it_was():
+    """`LiberoEnv.view_culling` (sim.env.cull_outside_view) leaves out the mesh geoms outside each camera's view:
+    the agentview and wrist images, the instance masks and the metric depth are the same to the bit with it on and
+    off, along a random arm motion, on LIBERO's camera and on a moved one (camera axis, level 5); and it does leave
+    triangles out (else the check would pass vacuously)."""
+    from oawam_lite.sim import perturb
+    from oawam_lite.sim.env import LiberoEnv
+
+    rng = np.random.default_rng(0)
+    for axis in ("none", "camera"):
+        env = LiberoEnv("libero_object", 0, get_config("lite"), depth=True)
+        try:
+            if axis != "none":
+                perturb.apply(env, axis, 5, 3)
+            env.reset(init_state=0)
+            for _ in range(6):
+                env.view_culling = False
+                before = dict(env.cull_stats)
+                full = env.observe()
+                assert env.cull_stats["culled"] == before["culled"]  # off: nothing left out
+                env.view_culling = True
+                culled = env.observe()
+                for key in ("agentview_rgb", "eye_in_hand_rgb", "seg", "agentview_depth"):
+                    np.testing.assert_array_equal(full[key], culled[key], err_msg=f"{axis}: {key}")
+                for _ in range(6):
+                    env.step(rng.uniform(-1.0, 1.0, 7))
+            stats = env.cull_stats
+            assert stats["renders"] > 0 and 0.03 < stats["culled"] / stats["triangles"] < 0.9, (axis, stats)
+        finally:
+            env.close()
+    with LiberoEnv("libero_object", 0, get_config("lite"), cameras=False) as env:
+        assert env.cull_stats is None  # no offscreen context: nothing to cull
+
+
 def test_demo_file_of_another_expert_site_sizes_is_refused(tmp_path):
     """A task file whose demos the expert made with other region sizes (`expert_site_sizes`; absent: the shrunk sites
     of every demo set before 2026-12-18) is refused by name instead of being reused or extended, and is kept."""

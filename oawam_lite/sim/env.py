@@ -49,6 +49,10 @@ from ..util import did_you_mean
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# Mesa's software renderer (llvmpipe) rasterizes in the calling thread: its default, one raster thread per core
+# beside every env process, only adds switches where each core already runs a worker; the pixels are the same to
+# the bit at any thread count (docs/evaluation.md, "Render threads"). Read when the first GL context is made.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 AGENTVIEW = "agentview"
 WRIST = "robot0_eye_in_hand"
@@ -183,6 +187,76 @@ def simplify_visual_meshes(env, grid_mm: float) -> tuple[int, int]:
     return before, after
 
 
+def outside_view(model, data, camera_id: int, aspect: float, geoms: np.ndarray) -> np.ndarray:
+    """The geoms of `geoms` whose bounding sphere (`geom_rbound` about the geom's frame, 1% + 1 mm of margin) lies
+    wholly outside fixed camera `camera_id`'s view frustum at the viewport's aspect (width / height); they put no
+    pixel into that camera's image while shadows and reflections are off. A camera given by sensor size rather
+    than fovy gets no culling (an empty array)."""
+    sensor = getattr(model, "cam_sensorsize", None)
+    if sensor is not None and np.any(sensor[camera_id]):
+        return geoms[:0]
+    rot = data.cam_xmat[camera_id].reshape(3, 3)  # columns: the camera's x (right), y (up), z (backward) axes
+    p = (data.geom_xpos[geoms] - data.cam_xpos[camera_id]) @ rot
+    x, y, z = p[:, 0], p[:, 1], -p[:, 2]  # z: depth along the viewing direction
+    r = model.geom_rbound[geoms] * 1.01 + 1e-3
+    ty = np.tan(np.radians(model.cam_fovy[camera_id]) / 2)
+    tx = ty * aspect
+    near = model.vis.map.znear * model.stat.extent
+    out = z < near - r
+    for t, u in ((tx, x), (tx, -x), (ty, y), (ty, -y)):  # the four side planes through the eye
+        out |= (u - t * z) / np.hypot(1.0, t) > r
+    return geoms[out]
+
+
+def cull_outside_view(env) -> dict[str, int] | None:
+    """Make every offscreen render of `env` leave out the mesh geoms outside the rendered camera's view (see
+    `outside_view`): each is moved to a hidden geom group for that one render and put back, so the pixels, masks
+    and depth are the same to the bit (tests/test_sim.py) and the physics never sees it. Returns its live state
+    {on, renders, triangles, culled}: `on` switches it (False: every geom is drawn), the counts are the mesh
+    triangles of every render and those left out; None where the env has no offscreen context or no hidden
+    geom group. With shadows and reflections on, a geom outside
+    the view could still cast into it: then nothing is culled."""
+    import mujoco
+
+    sim = env.sim
+    ctx = sim._render_context_offscreen
+    if ctx is None:
+        return None
+    if hasattr(ctx, "oawam_cull_stats"):
+        return ctx.oawam_cull_stats
+    hidden = [g for g in range(len(ctx.vopt.geomgroup)) if not ctx.vopt.geomgroup[g]]
+    if not hidden:
+        return None
+    m, d = sim.model._model, sim.data._data
+    meshes = np.flatnonzero(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH)
+    stats = dict(on=True, renders=0, triangles=0, culled=0)
+    render = ctx.render
+
+    def render_culled(width, height, camera_id=None, segmentation=False):
+        flags = ctx.scn.flags
+        exact = not (flags[mujoco.mjtRndFlag.mjRND_SHADOW] or flags[mujoco.mjtRndFlag.mjRND_REFLECTION])
+        shown = np.asarray(ctx.vopt.geomgroup, dtype=bool)[m.geom_group[meshes]]
+        tris = np.asarray(m.mesh_facenum)[m.geom_dataid[meshes]]  # live: the mesh grid may have changed them
+        cut = meshes[:0]
+        if stats["on"] and exact and camera_id is not None and camera_id >= 0:
+            cut = outside_view(m, d, camera_id, width / height, meshes[shown])
+        stats["renders"] += 1
+        stats["triangles"] += int(tris[shown].sum())
+        if not len(cut):
+            return render(width, height, camera_id=camera_id, segmentation=segmentation)
+        stats["culled"] += int(tris[np.isin(meshes, cut)].sum())
+        saved = m.geom_group[cut].copy()
+        m.geom_group[cut] = hidden[0]
+        try:
+            return render(width, height, camera_id=camera_id, segmentation=segmentation)
+        finally:
+            m.geom_group[cut] = saved
+
+    ctx.render = render_culled
+    ctx.oawam_cull_stats = stats
+    return stats
+
+
 # ---------------------------------------------------------------------------------- the env
 class LiberoEnv:
     """One LIBERO task, offscreen. See the module docstring for the observation dict.
@@ -205,13 +279,16 @@ class LiberoEnv:
             a state-only env, as the expert's, renders nothing). depth=True with cameras=False is an error.
         env_extra: more keyword arguments of LIBERO's env (LIBERO-plus's background variants pass
             `scene_properties`, sim/liberoplus.py); none by default.
+        view_culling: leave out of each render the mesh geoms outside that camera's view (`cull_outside_view`:
+            the same pixels, masks and depth, fewer triangles); False renders every geom (tests, benchmarks).
     """
 
     def __init__(self, suite: str, task: int | str, cfg: Config, cameras: bool = True,
                  fast_render: bool | None = None, camera_size: int | None = None, mesh_grid_mm: float | None = None,
                  bddl_file: str | Path | None = None, build_seed: int | None = None, wrist: bool = True,
-                 depth: bool | None = None, env_extra: dict | None = None) -> None:
+                 depth: bool | None = None, env_extra: dict | None = None, view_culling: bool = True) -> None:
         self.suite = suite
+        self._view_culling = bool(view_culling)
         self.env_extra = dict(env_extra or {})  # more keyword arguments of LIBERO's env (e.g. scene_properties)
         self.wrist = bool(wrist)
         self.depth = (cfg.pose_source == "camera" and bool(cameras)) if depth is None else bool(depth)
@@ -269,6 +346,9 @@ class LiberoEnv:
         if self.cameras:
             set_fast_render(self.raw, self.fast_render)
             self.mesh_triangles = simplify_visual_meshes(self.raw, self.mesh_grid_mm)
+        # {on, renders, triangles, culled}: the mesh triangles of every render, and those left out as outside the view
+        self.cull_stats = cull_outside_view(self.raw) if self.cameras else None
+        self.view_culling = self._view_culling
         self._refresh_names()
 
     def _refresh_names(self) -> None:
@@ -280,6 +360,17 @@ class LiberoEnv:
         for n in self.object_names:
             obj = raw.objects_dict.get(n) or raw.fixtures_dict.get(n)
             self._body_ids[n] = sim.model.body_name2id(obj.root_body)
+
+    @property
+    def view_culling(self) -> bool:
+        """Are the mesh geoms outside each rendered camera's view left out (`cull_outside_view`)? Settable."""
+        return self._view_culling
+
+    @view_culling.setter
+    def view_culling(self, on: bool) -> None:
+        self._view_culling = bool(on)
+        if self.cull_stats is not None:
+            self.cull_stats["on"] = self._view_culling
 
     def rebuild(self, bddl_file: str | Path | None = None) -> None:
         """Close the MuJoCo env and build it again (e.g. from a modified BDDL), keeping hooks."""

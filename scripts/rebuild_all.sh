@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 P=${1:-lite}
 OAWAM=".venv/bin/oawam"
-export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl} LP_NUM_THREADS=1 OMP_NUM_THREADS=1
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl} LP_NUM_THREADS=${LP_NUM_THREADS:-0} OMP_NUM_THREADS=1
 suites=$(.venv/bin/python -c "from oawam_lite.config import get_config; print(' '.join(get_config('$P').suites))")
 ntasks=$(.venv/bin/python -c "from oawam_lite.config import get_config; print(get_config('$P').tasks_per_suite)")
 for s in $suites; do  # two processes, half of the tasks each (rendering is CPU-bound)

@@ -108,6 +108,8 @@ class Config:
     steps: tuple[int, int, int] = (300, 200, 600)  # steps per stage 0, I, II
     stage2_cycles: int = 1  # Stage II as k warm-restarted cycles of steps[2] updates each (oawam_lite.plan)
     batch_size: int = 16  # the global batch of one update (all torchrun ranks together; each takes 1/N of it)
+    # the global batch per stage 0, I, II where they differ (the paper's App. G: 1024, 256, 128); 0 = batch_size
+    stage_batch: tuple[int, int, int] = (0, 0, 0)
     lr: tuple[float, float, float] = (1.5e-3, 2e-3, 2e-3)  # peak LR per stage (paper 1.5e-4, 2e-4, 2e-4)
     warmup_frac: float = 0.05
     min_lr_frac: float = 0.1  # cosine decays to this fraction of peak
@@ -171,6 +173,12 @@ class Config:
         """VQ codes per frame (paper 256)."""
         return self.vq_grid * self.vq_grid
 
+    def batch_for(self, stage: int | None = None) -> int:
+        """The global batch of one update of `stage` (default: the config's own): `stage_batch[stage]`, or
+        `batch_size` where that is 0."""
+        b = self.stage_batch[self.stage if stage is None else stage]
+        return int(b) if b else self.batch_size
+
     @property
     def head_dim(self) -> int:
         return self.hidden // self.n_heads
@@ -198,6 +206,9 @@ def _validate(c: Config) -> None:
     _check(len(c.steps) == 3 and all(isinstance(s, int) and s >= 0 for s in c.steps), "steps",
            f"must be three non-negative ints (stage 0, I, II), got {c.steps!r}")
     _check(len(c.lr) == 3 and all(x > 0 for x in c.lr), "lr", f"must be three positive floats, got {c.lr!r}")
+    _check(len(c.stage_batch) == 3 and all(isinstance(b, int) and not isinstance(b, bool) and b >= 0
+                                           for b in c.stage_batch), "stage_batch",
+           f"must be three non-negative ints (stage 0, I, II; 0 = batch_size), got {c.stage_batch!r}")
     _check(c.stage2_trunk in ("lora", "full"), "stage2_trunk", f"must be 'lora' or 'full', got {c.stage2_trunk!r}")
     _check(c.head_pool in ("role", "mean"), "head_pool", f"must be 'role' or 'mean', got {c.head_pool!r}")
     _check(c.label_encoder in ("minilm", "learned", "t5"), "label_encoder",
@@ -267,6 +278,7 @@ PRESETS: dict[str, Config] = {
         camera_size=256, vq_grid=16, vq_codebook=8192, text_max_len=38, text_vocab=49026,
         world_cnt_hidden=1024, world_pose_hidden=256, act_cond_dim=1024, flow_width=1024, flow_blocks=8,
         tau_dim=128, role_dim_attn=256, steps=(600_000, 50_000, 100_000), batch_size=128,
+        stage_batch=(1024, 256, 128),
         lr=(1.5e-4, 2e-4, 2e-4), warmup_frac=0.02, lora_r=32, lora_alpha=64,
         suites=SUITES, demos_per_task=50, label_encoder="t5", vision_backend="paper", mask_backend="sam3",
     ),
@@ -296,7 +308,7 @@ VARIANTS: dict[str, dict] = {
 # are, so a checkpoint disagreeing with its own variant's value is worth a warning.
 TRAINING_FIELDS: frozenset[str] = frozenset({
     "stage",  # rebuilt from meta.json's own 'stage'
-    "steps", "stage2_cycles", "batch_size", "lr", "warmup_frac", "min_lr_frac", "oa_anneal_frac", "betas", "weight_decay",
+    "steps", "stage2_cycles", "batch_size", "stage_batch", "lr", "warmup_frac", "min_lr_frac", "oa_anneal_frac", "betas", "weight_decay",
     "grad_clip", "cpu_bf16", "ema_decay", "stage2_trunk", "lora_r", "lora_alpha", "lora_dropout", "seed",
     "flow_draws", "compose_samples", "lambda_world", "lambda_vq", "lambda_compose", "lambda_role",
     "lambda_pose", "vq_token_weight", "compose_ramp_frac", "role_until_frac",
@@ -311,7 +323,7 @@ TRAINING_FIELDS: frozenset[str] = frozenset({
 BEFORE_FIELD_EXISTED: dict[str, object] = {
     "past_action_tokens": True, "frame_time": "episode", "train_demos": 0,
     "pose_source": "sim", "slot_source": "sim", "roles_from": "bddl", "mesh_grid_mm": 0.0, "flow_noise": 1.0,
-    "cpu_bf16": False,
+    "cpu_bf16": False, "stage_batch": (0, 0, 0),
 }
 
 

@@ -381,11 +381,12 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
 
     # ---- model, optimizer, EMA, sampler (from the resume state when resuming) -------------------
     d = setup_distributed(cfg, strategy)
-    for field in ("batch_size", "compose_samples"):  # global counts: each rank takes its equal share
-        if getattr(cfg, field) % d.world:
-            raise TrainError(f"{field} = {getattr(cfg, field)} is the count for all {d.world} ranks together and "
+    for field, n in (("batch_size", cfg.batch_for(stage)), ("compose_samples", cfg.compose_samples)):
+        if n % d.world:  # global counts: each rank takes its equal share
+            name = field if field != "batch_size" or n == cfg.batch_size else f"stage_batch[{stage}]"
+            raise TrainError(f"{name} = {n} is the count for all {d.world} ranks together and "
                              f"must divide evenly among them (e.g. --set {field}="
-                             f"{max(d.world, getattr(cfg, field) // d.world * d.world)})")
+                             f"{max(d.world, n // d.world * d.world)})")
     full_trunk = stage == 2 and cfg.stage2_trunk == "full"
     lora = stage == 2 and not full_trunk
     model, init_meta = _build_model(cfg, variant_name, model_fn, None if resume else init, stats, d.device,
@@ -429,7 +430,7 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
         for step in range(start, end):
             t0, c0 = time.perf_counter(), time.process_time()
             snap = (run.sampler.state_dict(), _rng_state())  # what an interrupted update must give back
-            idx = rank_batch(run.sampler, cfg.batch_size, d)
+            idx = rank_batch(run.sampler, cfg.batch_for(stage), d)
             batch = _to_device(collate([dataset[i] for i in idx]), d.device)
             if "input_ids" in batch:
                 n_tokens = int(batch["input_ids"].numel()) * d.world
@@ -617,7 +618,7 @@ def _meta_common(cfg: Config, variant_name: str, total: int, stats: dict | None,
                           backend=ckpt.jsonable(getattr(dataset, "backend", None)),
                           cache=ckpt.jsonable(getattr(dataset, "root", None))),
                 vq_path=ckpt.jsonable(getattr(dataset, "vq_path", None)),
-                world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_size // d.world,
+                world_size=d.world, strategy=d.strategy, batch_size_per_rank=cfg.batch_for() // d.world,
                 git=ckpt.git_commit())
     if resumed_meta:  # a resumed run keeps the init its first part recorded
         meta["init"] = resumed_meta.get("init")

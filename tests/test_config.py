@@ -15,6 +15,20 @@ def test_paper_dimensions():
     assert (c.slot_dim, c.raw_dim, c.addr_in_dim, c.n_codes, c.vq_codebook) == (320, 540, 512, 256, 8192)
 
 
+def test_stage_batches_are_the_papers_global_batches():
+    """App. G's global batch per stage (Stage 0 1024, Stage I 256, Stage II 128) in the paper preset; a preset without
+    stage_batch takes batch_size in every stage; a bad value names the field."""
+    paper = get_config("paper")
+    assert [paper.batch_for(s) for s in (0, 1, 2)] == [1024, 256, 128]
+    assert get_config("paper", stage=1).batch_for() == 256
+    lite = get_config("lite")
+    assert [lite.batch_for(s) for s in (0, 1, 2)] == [lite.batch_size] * 3
+    assert get_config("lite", stage_batch=(0, 8, 0)).batch_for(1) == 8
+    for bad in ((0, -1, 0), (0, 0), (1.5, 0, 0)):
+        with pytest.raises(ValueError, match="stage_batch"):
+            get_config("lite", stage_batch=bad)
+
+
 def test_unknown_preset_suggests_closest():
     with pytest.raises(ValueError, match="Did you mean 'lite'"):
         get_config("lit")

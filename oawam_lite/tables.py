@@ -740,8 +740,12 @@ def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> s
         missing = [f"{v} ({'non-privileged' if p else 'privileged'})" for v in ("V0", "V2") for p in (False, True)
                    if not any(k[0] == v and (k[1] != _PRIVILEGED) == p for k in have)]
         if missing:
+            try:  # the folder as a reader of the report finds it: relative to the working directory where it can be
+                where = Path(results).resolve().relative_to(Path.cwd().resolve())
+            except ValueError:
+                where = Path(results)
             lines += [f"Not measured yet: {', '.join(missing)}; non-privileged rows go under "
-                      f"`{results}/{NONPRIV_FOLDER}/`.", ""]
+                      f"`{where / NONPRIV_FOLDER}/` (`bash scripts/nonpriv.sh` trains and evaluates them).", ""]
         used = pd.concat([cells[k][c] for k in have for c in ("in distribution", "camera 1,3,5")])
         srcs = sorted({(f"{NONPRIV_FOLDER}/" if fo == NONPRIV_FOLDER else "") + str(f)
                        for fo, f in zip(used["folder"], used.get("source_file", ["?"] * len(used)), strict=True)})

@@ -28,10 +28,14 @@ def _cmd_demos(a: argparse.Namespace) -> None:
 
 
 def _cmd_expert(a: argparse.Namespace) -> None:
-    from .sim.expert import success_table
+    from .sim.expert import success_markdown, success_table, write_doc_table
 
-    success_table(get_config(a.preset), suites=a.suite, n_seeds=a.seeds, tasks=_ints(a.tasks), out_csv=Path(a.out),
-                  fixed=a.fixed_init)
+    kinds = ["sampled", "fixed"] if a.init == "both" else ["fixed" if a.fixed_init or a.init == "fixed" else "sampled"]
+    df = success_table(get_config(a.preset), suites=a.suite, n_seeds=a.seeds, tasks=_ints(a.tasks),
+                       out_csv=Path(a.out), kinds=kinds, resume=a.resume)
+    if a.doc:
+        write_doc_table(Path(a.doc), success_markdown(df), a.out)
+        print(f"[expert] the table in {a.doc} now shows {a.out} ({len(df)} rows)")
 
 
 def _cmd_vq(a: argparse.Namespace) -> None:
@@ -182,7 +186,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--tasks", default=None)
     s.add_argument("--out", default="data/results/expert_success.csv")
     s.add_argument("--fixed-init", action="store_true",
-                   help="LIBERO's fixed init states 0..seeds-1 instead of sampled ones")
+                   help="LIBERO's fixed init states 0..seeds-1 instead of sampled ones (= --init fixed)")
+    s.add_argument("--init", choices=("sampled", "fixed", "both"), default="sampled",
+                   help="sampled initial states (seeds 10000..), LIBERO's fixed ones (0..seeds-1), or both")
+    s.add_argument("--resume", action="store_true",
+                   help="keep the rows --out already has for every (suite, task, init kind) measured whole")
+    s.add_argument("--doc", default=None,
+                   help="also write the table into this markdown file's expert-table block (docs/simulator.md)")
     s.set_defaults(fn=_cmd_expert)
 
     s = sub.add_parser("vq", help="train the lite image tokenizer (VQ-VAE) on the kit's frames")

@@ -255,3 +255,57 @@ def test_a_failed_rim_pinch_is_retried_on_another_side():
         assert ex.plan_grasp("plate_1")[1] == pytest.approx(sides[0])
     finally:
         env.close()
+
+
+def test_expert_table_resumes_whole_task_kinds_and_renders_the_doc_block(tmp_path, monkeypatch):
+    """`success_table(kinds=both, resume=True)` keeps the rows of every (task, init kind) measured whole and measures
+    a part-measured or missing one again; `success_markdown` gives each task's sampled and fixed rates and its named
+    failures; `write_doc_table` replaces only the marked block and refuses a doc without it, unchanged."""
+    import pandas as pd
+
+    from oawam_lite.sim import env as sim_env
+    from oawam_lite.sim import expert as E
+
+    class FakeEnv:  # the table's episodes come from episode_fn: no simulator is built
+        def __init__(self, suite, task, cfg, cameras=True):
+            self.task_name = sim_env.task_names(suite)[task]
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(sim_env, "LiberoEnv", FakeEnv)
+    calls = []
+
+    def episode(env, seed=None, init_state=None):
+        calls.append((env.task_name, seed, init_state))
+        ok = init_state != 1  # fixed init state 1 fails, every sampled seed succeeds
+        return dict(success=ok, steps=100, reason="" if ok else "could not lift plate_1")
+
+    out = tmp_path / "expert.csv"
+    cfg = get_config("lite")
+    df = E.success_table(cfg, ["libero_goal"], 3, tasks=[0, 5], out_csv=out, kinds=["sampled", "fixed"],
+                         episode_fn=episode)
+    assert len(df) == 12 and len(calls) == 12 and pd.read_csv(out).shape[0] == 12
+    # cut task 5's fixed rows short: a resumed run keeps the three whole (task, kind) groups, re-runs that one
+    d = pd.read_csv(out)
+    d[~((d.task_id == 5) & (d.init_state == 2))].to_csv(out, index=False)
+    calls.clear()
+    df2 = E.success_table(cfg, ["libero_goal"], 3, tasks=[0, 5], out_csv=out, kinds=["sampled", "fixed"],
+                          resume=True, episode_fn=episode)
+    assert calls == [(sim_env.task_names("libero_goal")[5], None, k) for k in range(3)]
+    assert len(df2) == 12 and not df2.duplicated(["task_id", "seed", "init_state"]).any()
+    md = E.success_markdown(df2)
+    row5 = next(line for line in md.splitlines() if "| 5 |" in line)
+    assert "| 3/3 (100%) | 2/3 (67%) |" in row5 and "**not solved**" in row5 and "could not lift plate_1 x1" in row5
+    doc = tmp_path / "doc.md"
+    doc.write_text("intro\n")
+    with pytest.raises(ValueError, match="no expert-table block"):
+        E.write_doc_table(doc, md, str(out))
+    assert doc.read_text() == "intro\n"
+    begin, end = E.EXPERT_TABLE_MARKS
+    doc.write_text(f"intro\n{begin}\nold table\n{end}\nafter\n")
+    E.write_doc_table(doc, md, str(out))
+    text = doc.read_text()
+    assert "old table" not in text and row5 in text and text.startswith("intro\n") and text.endswith(f"{end}\nafter\n")
+    with pytest.raises(ValueError, match="kinds"):
+        E.success_table(cfg, ["libero_goal"], 1, tasks=[0], kinds=["random"], episode_fn=episode)

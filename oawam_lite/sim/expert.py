@@ -1533,44 +1533,122 @@ def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | 
 
 
 def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Sequence[int] | None = None,
-                  out_csv: Path | None = None, seed0: int = 10_000, fixed: bool = False):
+                  out_csv: Path | None = None, seed0: int = 10_000, fixed: bool = False,
+                  kinds: Sequence[str] | None = None, resume: bool = False, episode_fn=None):
     """The expert's success per (suite, task, seed), sampled initial states, no cameras.
 
     Seeds are `seed0 + k` (k < n_seeds), disjoint from the demo seeds' default range; column `init_state` is -1.
-    `fixed`: LIBERO's fixed init states 0..n_seeds-1 instead (column `init_state`; `seed` is -1).
-    Each failed row names its reason (column `reason`: unsupported goal, could not lift, dropped, timeout in
-    <phase>, plan ended with the unmet predicates). Prints one summary line per task and saves the table to
-    `out_csv`.
-    """
+    `fixed`: LIBERO's fixed init states 0..n_seeds-1 instead (column `init_state`; `seed` is -1). `kinds`: any of
+    "sampled", "fixed" (default: the one `fixed` names); both = issue 14's table, each task on 50 sampled and on
+    LIBERO's 50 fixed states. Each failed row names its reason (column `reason`: unsupported goal, could not lift,
+    dropped, timeout in <phase>, plan ended with the unmet predicates). Prints one summary line per task and kind and
+    saves the table to `out_csv` after each. `resume`: keep the rows `out_csv` already has for a (suite, task, kind)
+    that has all its episodes (those are not re-run); a part-measured one is measured again whole.
+    `episode_fn(env, seed=, init_state=)` replaces `run_episode` (tests)."""
     import pandas as pd
 
     from .env import LiberoEnv, task_names
 
     if isinstance(suites, str):
         suites = [suites]
-    rows = []
+    kinds = list(kinds) if kinds else ["fixed" if fixed else "sampled"]
+    bad = [k for k in kinds if k not in ("sampled", "fixed")]
+    if bad:
+        raise ValueError(f"success_table: kinds must be 'sampled' or 'fixed', got {bad}")
+    episode_fn = episode_fn or run_episode
+    rows: list[dict] = []
+    done: set[tuple] = set()
+    if resume and out_csv is not None and Path(out_csv).is_file():
+        old = pd.read_csv(out_csv)
+        need = {"suite", "task_id", "seed", "init_state", "success", "steps", "reason"}
+        if not need <= set(old.columns):
+            raise ValueError(f"{out_csv}: not an expert table (columns {sorted(need - set(old.columns))} missing); "
+                             "move it away or name another --out")
+        old["kind"] = np.where(old["init_state"] >= 0, "fixed", "sampled")
+        for (su, tid, kind), g in old.groupby(["suite", "task_id", "kind"]):
+            want = set(range(n_seeds)) if kind == "fixed" else set(range(seed0, seed0 + n_seeds))
+            have = set(g["init_state"] if kind == "fixed" else g["seed"])
+            if want <= have:
+                done.add((su, int(tid), kind))
+                keep = g[g["init_state"].isin(want)] if kind == "fixed" else g[g["seed"].isin(want)]
+                rows += keep.drop(columns="kind").to_dict("records")
     for suite in suites:
         ids = list(tasks) if tasks is not None else list(range(len(task_names(suite))))
         for tid in ids:
+            todo = [k for k in kinds if (suite, tid, k) not in done]
+            if not todo:
+                print(f"{suite:15s} {tid:2d} kept from {out_csv} ({', '.join(kinds)})", flush=True)
+                continue
             env = LiberoEnv(suite, tid, cfg, cameras=False)
             try:
-                t0 = time.time()
-                for k in range(n_seeds):
-                    r = run_episode(env, init_state=k) if fixed else run_episode(env, seed=seed0 + k)
-                    rows.append(dict(suite=suite, task_id=tid, task=env.task_name, seed=-1 if fixed else seed0 + k,
-                                     init_state=k if fixed else -1, success=int(r["success"]), steps=r["steps"],
-                                     reason=r["reason"]))
-                sub = [r for r in rows if r["suite"] == suite and r["task_id"] == tid]
-                rate = np.mean([r["success"] for r in sub])
-                print(f"{suite:15s} {tid:2d} {env.task_name[:70]:70s} {rate * 100:5.1f}% "
-                      f"({sum(r['success'] for r in sub)}/{len(sub)}) {np.mean([r['steps'] for r in sub]):.0f} steps "
-                      f"{(time.time() - t0) / max(n_seeds, 1):.1f} s/ep", flush=True)
+                for kind in todo:
+                    t0, sub = time.time(), []
+                    for k in range(n_seeds):
+                        r = (episode_fn(env, init_state=k) if kind == "fixed"
+                             else episode_fn(env, seed=seed0 + k))
+                        sub.append(dict(suite=suite, task_id=tid, task=env.task_name,
+                                        seed=-1 if kind == "fixed" else seed0 + k,
+                                        init_state=k if kind == "fixed" else -1, success=int(r["success"]),
+                                        steps=r["steps"], reason=r["reason"]))
+                    rows += sub
+                    rate = np.mean([r["success"] for r in sub])
+                    print(f"{suite:15s} {tid:2d} {env.task_name[:60]:60s} {kind:7s} {rate * 100:5.1f}% "
+                          f"({sum(r['success'] for r in sub)}/{len(sub)}) {np.mean([r['steps'] for r in sub]):.0f} "
+                          f"steps {(time.time() - t0) / max(n_seeds, 1):.1f} s/ep", flush=True)
+                    _save(pd.DataFrame(rows), out_csv)  # after every task and kind: an interrupted run keeps it
             finally:
                 env.close()
-            _save(pd.DataFrame(rows), out_csv)  # after every task, so an interrupted run keeps what it measured
     df = pd.DataFrame(rows)
     _save(df, out_csv)
     return df
+
+
+def success_markdown(df, solved_at: float = 0.9) -> str:
+    """The expert table of docs/simulator.md from `success_table`'s rows: per task the successes on sampled and on
+    fixed initial states (k/n, %), mean steps, whether both reach `solved_at`, and the failure reasons seen (the
+    phase names only, counted)."""
+    import pandas as pd
+
+    df = df.copy()
+    df["kind"] = np.where(df["init_state"] >= 0, "fixed", "sampled")
+    lines = ["| suite | id | task | sampled | fixed | mean steps | status | failure reasons |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (suite, tid), g in df.groupby(["suite", "task_id"], sort=False):
+        cells, ok = {}, True
+        for kind in ("sampled", "fixed"):
+            h = g[g["kind"] == kind]
+            if len(h):
+                cells[kind] = f"{int(h['success'].sum())}/{len(h)} ({100 * h['success'].mean():.0f}%)"
+                ok = ok and h["success"].mean() >= solved_at
+            else:
+                cells[kind], ok = "not run", False
+        reasons = pd.Series([str(r).split(",")[0].split(" (")[0] for r in g.loc[g["success"] == 0, "reason"]])
+        why = "; ".join(f"{k} x{v}" for k, v in reasons.value_counts().items()) if len(reasons) else ""
+        status = "solved" if ok else "**not solved**"
+        lines.append(f"| {suite} | {int(tid)} | {str(g['task'].iloc[0]).replace('_', ' ')} | {cells['sampled']} | "
+                     f"{cells['fixed']} | {g['steps'].mean():.0f} | {status} | {why} |")
+    return "\n".join(lines) + "\n"
+
+
+EXPERT_TABLE_MARKS = ("<!-- expert-table: begin (oawam expert --doc) -->", "<!-- expert-table: end -->")
+
+
+def write_doc_table(doc: Path, table_md: str, source: str) -> None:
+    """Replace the block between EXPERT_TABLE_MARKS in `doc` with `table_md` (and a line naming `source`); a doc
+    without both marks is refused by name and left as it is."""
+    import os
+
+    doc = Path(doc)
+    text = doc.read_text()
+    begin, end = EXPERT_TABLE_MARKS
+    i, j = text.find(begin), text.find(end)
+    if i < 0 or j < i:
+        raise ValueError(f"{doc}: no expert-table block (a line '{begin}' and, after it, '{end}'): add both where the "
+                         "table goes; nothing was written")
+    block = f"{begin}\nRows: `{source}`.\n\n{table_md}"
+    tmp = doc.with_name(doc.name + ".partial")
+    tmp.write_text(text[:i] + block + text[j:])
+    os.replace(tmp, doc)
 
 
 def _save(df, out_csv: Path | None) -> None:

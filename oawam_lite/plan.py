@@ -120,7 +120,7 @@ def recipe_drift(meta: dict, cfg: Config) -> list[str]:
         if f not in rec:
             continue
         have, want = rec[f], getattr(cfg, f)
-        if f in ("steps", "lr"):
+        if f in ("steps", "lr", "stage_batch"):
             have, want = (list(have)[cfg.stage] if isinstance(have, (list, tuple)) and len(have) > cfg.stage
                           else have), want[cfg.stage]
         elif isinstance(want, tuple):

@@ -381,12 +381,18 @@ def train(cfg: Config, variant_name: str = "V0", steps: int | None = None, out_d
 
     # ---- model, optimizer, EMA, sampler (from the resume state when resuming) -------------------
     d = setup_distributed(cfg, strategy)
+    per_stage = bool(cfg.stage_batch[stage])  # the stage's batch comes from stage_batch, not batch_size
     for field, n in (("batch_size", cfg.batch_for(stage)), ("compose_samples", cfg.compose_samples)):
         if n % d.world:  # global counts: each rank takes its equal share
-            name = field if field != "batch_size" or n == cfg.batch_size else f"stage_batch[{stage}]"
-            raise TrainError(f"{name} = {n} is the count for all {d.world} ranks together and "
-                             f"must divide evenly among them (e.g. --set {field}="
-                             f"{max(d.world, n // d.world * d.world)})")
+            ok = max(d.world, n // d.world * d.world)
+            if field == "batch_size" and per_stage:
+                field, fix = f"stage_batch[{stage}]", ",".join(
+                    str(ok if k == stage else b) for k, b in enumerate(cfg.stage_batch))
+                hint = f"get_config(..., stage_batch=({fix}))"  # a tuple: not a --set scalar
+            else:
+                hint = f"--set {field}={ok}"
+            raise TrainError(f"{field} = {n} is the count for all {d.world} ranks together and "
+                             f"must divide evenly among them (e.g. {hint})")
     full_trunk = stage == 2 and cfg.stage2_trunk == "full"
     lora = stage == 2 and not full_trunk
     model, init_meta = _build_model(cfg, variant_name, model_fn, None if resume else init, stats, d.device,

@@ -94,3 +94,17 @@ def test_paper_vocab_uses_chameleon_vq_range():
     # the real tokenizer's IMGIMG ids 4-8195 (the paper writes 3-8194; oawam_lite/vocab.py, tests/test_vocab.py)
     v = vocab_layout(get_config("paper"))
     assert (v.vq_range.start, v.vq_range.stop - 1, v.size) == (4, 8195, 65536)
+
+
+def test_a_stage_batch_that_does_not_split_among_ranks_is_named(monkeypatch):
+    """The divisibility check reads the stage's own batch: with stage_batch set, a count that does not split among
+    the ranks is refused naming stage_batch[stage] (not batch_size, which that stage does not use)."""
+    from oawam_lite import train as T
+
+    class TwoRanks:
+        world, rank, device, strategy = 2, 0, "cpu", "ddp"
+
+    monkeypatch.setattr(T, "setup_distributed", lambda cfg, strategy: TwoRanks())
+    cfg = get_config("debug", stage=1, stage_batch=(0, 5, 0))
+    with pytest.raises(T.TrainError, match=r"stage_batch\[1\] = 5 .*stage_batch=\(0,4,0\)"):
+        T.train(cfg, "V0", steps=1, dataset=[{"x": 0}] * 8)

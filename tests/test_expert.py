@@ -294,6 +294,13 @@ def test_expert_table_resumes_whole_task_kinds_and_renders_the_doc_block(tmp_pat
                           resume=True, episode_fn=episode)
     assert calls == [(sim_env.task_names("libero_goal")[5], None, k) for k in range(3)]
     assert len(df2) == 12 and not df2.duplicated(["task_id", "seed", "init_state"]).any()
+    # a part-measured task that this run does not cover keeps its rows (nothing already written is lost)
+    d = pd.read_csv(out)
+    d[~((d.task_id == 5) & (d.init_state == 2))].to_csv(out, index=False)
+    calls.clear()
+    df3 = E.success_table(cfg, ["libero_goal"], 3, tasks=[0], out_csv=out, kinds=["sampled", "fixed"],
+                          resume=True, episode_fn=episode)
+    assert calls == [] and len(df3) == 11 and len(pd.read_csv(out)) == 11
     md = E.success_markdown(df2)
     row5 = next(line for line in md.splitlines() if "| 5 |" in line)
     assert "| 3/3 (100%) | 2/3 (67%) |" in row5 and "**not solved**" in row5 and "could not lift plate_1 x1" in row5

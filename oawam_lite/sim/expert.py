@@ -1558,6 +1558,8 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
     episode_fn = episode_fn or run_episode
     rows: list[dict] = []
     done: set[tuple] = set()
+    covered = {(su, int(t), k) for su in suites
+               for t in (list(tasks) if tasks is not None else range(len(task_names(su)))) for k in kinds}
     if resume and out_csv is not None and Path(out_csv).is_file():
         old = pd.read_csv(out_csv)
         need = {"suite", "task_id", "seed", "init_state", "success", "steps", "reason"}
@@ -1572,6 +1574,8 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
                 done.add((su, int(tid), kind))
                 keep = g[g["init_state"].isin(want)] if kind == "fixed" else g[g["seed"].isin(want)]
                 rows += keep.drop(columns="kind").to_dict("records")
+            elif (su, int(tid), kind) not in covered:  # part-measured, and not this run's: kept as it is
+                rows += g.drop(columns="kind").to_dict("records")
     for suite in suites:
         ids = list(tasks) if tasks is not None else list(range(len(task_names(suite))))
         for tid in ids:

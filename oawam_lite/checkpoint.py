@@ -32,14 +32,15 @@ import csv
 import dataclasses
 import hashlib
 import json
-import os
 import subprocess
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
+
+from .util import atomic_write  # noqa: F401  (re-exported: callers and tests use checkpoint.atomic_write)
 
 WEIGHTS = "model.safetensors"
 META = "meta.json"
@@ -70,25 +71,6 @@ def git_commit(repo: Path | None = None) -> dict:
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     return {"commit": commit or None, "dirty": dirty}
-
-
-def atomic_write(path: Path, writer: Callable[[Path], None]) -> Path:
-    """Call `writer(tmp)` on a temporary name beside `path`, then rename it onto `path`.
-
-    If `writer` raises, the temporary file is removed and `path` is untouched.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        writer(tmp)
-        with open(tmp, "rb") as f:  # make the bytes durable before the rename makes them visible
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def _sha256(path: Path) -> str:

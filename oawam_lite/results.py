@@ -73,7 +73,7 @@ def append_rows(path: Path | str, rows: Sequence[dict], columns: Sequence[str]) 
         if missing:
             raise ValueError(f"row for '{path}' lacks the column(s) {missing}: {r}")
         w.writerow({c: r[c] for c in columns})
-    from .checkpoint import atomic_write  # temp file in the same folder, fsync, rename
+    from .util import atomic_write  # temp file in the same folder, fsync, rename
 
     text = old + buf.getvalue()
     return atomic_write(path, lambda tmp: tmp.write_text(text, newline=""))

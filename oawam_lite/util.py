@@ -1,9 +1,12 @@
-"""Small helpers shared across the kit: the 'did you mean' hint of the errors that reject an unknown name."""
+"""Small helpers shared across the kit: the 'did you mean' hint of the errors that reject an unknown name, and the
+atomic file write (temporary name, fsync, rename) that checkpoints, result rows and the expert's tables use."""
 
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable
+import os
+from collections.abc import Callable, Iterable
+from pathlib import Path
 
 
 def did_you_mean(name: str, valid: Iterable[str]) -> str:
@@ -14,3 +17,22 @@ def did_you_mean(name: str, valid: Iterable[str]) -> str:
     """
     close = difflib.get_close_matches(str(name), [str(v) for v in valid], n=1, cutoff=0.0)
     return f" Did you mean '{close[0]}'?" if close else ""
+
+
+def atomic_write(path: Path, writer: Callable[[Path], None]) -> Path:
+    """Call `writer(tmp)` on a temporary name beside `path`, then rename it onto `path`.
+
+    If `writer` raises, the temporary file is removed and `path` is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        writer(tmp)
+        with open(tmp, "rb") as f:  # make the bytes durable before the rename makes them visible
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path

@@ -244,7 +244,7 @@ def cull_outside_view(env) -> dict[str, int] | None:
         stats["triangles"] += int(tris[shown].sum())
         if not len(cut):
             return render(width, height, camera_id=camera_id, segmentation=segmentation)
-        stats["culled"] += int(tris[np.isin(meshes, cut)].sum())
+        stats["culled"] += int(np.asarray(m.mesh_facenum)[m.geom_dataid[cut]].sum())
         saved = m.geom_group[cut].copy()
         m.geom_group[cut] = hidden[0]
         try:

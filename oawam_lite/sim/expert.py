@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import OSC_POS_SCALE, OSC_ROT_SCALE, SUITE_MAX_STEPS, Config
+from ..util import atomic_write
 from .settle import EXPERT_SETTLE_STEPS
 
 POS_SCALE, ROT_SCALE = OSC_POS_SCALE, OSC_ROT_SCALE  # m, rad per unit action (config: robosuite OSC_POSE)
@@ -1532,6 +1533,11 @@ def run_episode(env, seed: int | None = None, init_state=None, max_steps: int | 
     return dict(success=success, steps=t, reason=reason, obs=obs)
 
 
+def _init_kind(df):
+    """Per row of an expert table: "fixed" (one of LIBERO's init states, `init_state` >= 0) or "sampled"."""
+    return np.where(df["init_state"] >= 0, "fixed", "sampled")
+
+
 def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Sequence[int] | None = None,
                   out_csv: Path | None = None, seed0: int = 10_000, fixed: bool = False,
                   kinds: Sequence[str] | None = None, resume: bool = False, episode_fn=None):
@@ -1558,15 +1564,15 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
     episode_fn = episode_fn or run_episode
     rows: list[dict] = []
     done: set[tuple] = set()
-    covered = {(su, int(t), k) for su in suites
-               for t in (list(tasks) if tasks is not None else range(len(task_names(su)))) for k in kinds}
+    ids_of = {su: list(tasks) if tasks is not None else list(range(len(task_names(su)))) for su in suites}
+    covered = {(su, int(t), k) for su, ids in ids_of.items() for t in ids for k in kinds}
     if resume and out_csv is not None and Path(out_csv).is_file():
         old = pd.read_csv(out_csv)
         need = {"suite", "task_id", "seed", "init_state", "success", "steps", "reason"}
         if not need <= set(old.columns):
             raise ValueError(f"{out_csv}: not an expert table (columns {sorted(need - set(old.columns))} missing); "
                              "move it away or name another --out")
-        old["kind"] = np.where(old["init_state"] >= 0, "fixed", "sampled")
+        old["kind"] = _init_kind(old)
         for (su, tid, kind), g in old.groupby(["suite", "task_id", "kind"]):
             want = set(range(n_seeds)) if kind == "fixed" else set(range(seed0, seed0 + n_seeds))
             have = set(g["init_state"] if kind == "fixed" else g["seed"])
@@ -1576,8 +1582,7 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
                 rows += keep.drop(columns="kind").to_dict("records")
             elif (su, int(tid), kind) not in covered:  # part-measured, and not this run's: kept as it is
                 rows += g.drop(columns="kind").to_dict("records")
-    for suite in suites:
-        ids = list(tasks) if tasks is not None else list(range(len(task_names(suite))))
+    for suite, ids in ids_of.items():
         for tid in ids:
             todo = [k for k in kinds if (suite, tid, k) not in done]
             if not todo:
@@ -1614,7 +1619,7 @@ def success_markdown(df, solved_at: float = 0.9) -> str:
     import pandas as pd
 
     df = df.copy()
-    df["kind"] = np.where(df["init_state"] >= 0, "fixed", "sampled")
+    df["kind"] = _init_kind(df)
     lines = ["| suite | id | task | sampled | fixed | mean steps | status | failure reasons |",
              "|---|---|---|---|---|---|---|---|"]
     for (suite, tid), g in df.groupby(["suite", "task_id"], sort=False):
@@ -1640,8 +1645,6 @@ EXPERT_TABLE_MARKS = ("<!-- expert-table: begin (oawam expert --doc) -->", "<!--
 def write_doc_table(doc: Path, table_md: str, source: str) -> None:
     """Replace the block between EXPERT_TABLE_MARKS in `doc` with `table_md` (and a line naming `source`); a doc
     without both marks is refused by name and left as it is."""
-    import os
-
     doc = Path(doc)
     text = doc.read_text()
     begin, end = EXPERT_TABLE_MARKS
@@ -1650,19 +1653,10 @@ def write_doc_table(doc: Path, table_md: str, source: str) -> None:
         raise ValueError(f"{doc}: no expert-table block (a line '{begin}' and, after it, '{end}'): add both where the "
                          "table goes; nothing was written")
     block = f"{begin}\nRows: `{source}`.\n\n{table_md}"
-    tmp = doc.with_name(doc.name + ".partial")
-    tmp.write_text(text[:i] + block + text[j:])
-    os.replace(tmp, doc)
+    atomic_write(doc, lambda tmp: tmp.write_text(text[:i] + block + text[j:]))
 
 
 def _save(df, out_csv: Path | None) -> None:
     """Write the table atomically (temporary name, then rename)."""
-    import os
-
-    if out_csv is None:
-        return
-    out_csv = Path(out_csv)
-    out_csv.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_csv.with_name(out_csv.name + ".partial")
-    df.to_csv(tmp, index=False)
-    os.replace(tmp, out_csv)
+    if out_csv is not None:
+        atomic_write(Path(out_csv), lambda tmp: df.to_csv(tmp, index=False))

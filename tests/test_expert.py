@@ -257,6 +257,36 @@ def test_a_failed_rim_pinch_is_retried_on_another_side():
         env.close()
 
 
+@pytest.mark.sim
+def test_the_plate_is_dragged_on_the_table_into_the_region():
+    """libero_goal 5, seed 10000 (a seed whose carried plate swung down from its pinched rim: 'could not lift'): the
+    expert slides the plate with its rim pinched. Its planned route ends inside the region's box shrunk by 1.5 cm;
+    the episode succeeds within libero_goal's 300-step horizon, and the plate's bottom never rises 1 cm above where
+    it settled (it is slid, not carried)."""
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.sim.expert import ScriptedExpert, object_points, run_episode, site_box
+    from oawam_lite.sim.settle import EXPERT_SETTLE_STEPS
+
+    env = LiberoEnv("libero_goal", 5, get_config("debug"), cameras=False)
+    try:
+        _settle(env, seed=10_000)
+        ex = ScriptedExpert(env)
+        pts = object_points(env, "plate_1")
+        g, yaw, _ = ex.plan_grasp("plate_1")
+        goal, half = site_box(env, "main_table_stove_front_region", "libero")
+        route = ex._drag_route("plate_1", pts, goal, half, g, yaw)
+        assert np.all(np.abs(route[-1] - goal[:2]) <= half[:2] - 0.015 + 1e-9), route
+
+        heights = []
+        r = run_episode(env, seed=10_000, record=lambda obs, a: heights.append(object_points(env, "plate_1")[:, 2].min()))
+        assert r["success"], r["reason"]
+        assert r["steps"] <= 300  # libero_goal's evaluation horizon
+        settled = heights[EXPERT_SETTLE_STEPS]
+        assert max(heights[EXPERT_SETTLE_STEPS:]) - settled < 0.01
+    finally:
+        env.close()
+
+
 def test_expert_table_resumes_whole_task_kinds_and_renders_the_doc_block(tmp_path, monkeypatch):
     """`success_table(kinds=both, resume=True)` keeps the rows of every (task, init kind) measured whole and measures
     a part-measured or missing one again; `success_markdown` gives each task's sampled and fixed rates and its named

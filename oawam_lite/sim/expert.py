@@ -55,8 +55,12 @@ class ExpertParams:
     max_wait: int = 60  # step cap of one waypoint
     # push flat, wide objects (plates) to a region of their own surface instead of pinching their rim: off, because
     # it does worse (libero_goal 5, seeds 10000-10019, 2026-12-24: 9/20 pushed vs 13/20 carried; the straight push
-    # line shoves the neighbours, docs/simulator.md)
+    # line shoves the neighbours, docs/simulator.md). `drag_flat` below takes such objects when this is off
     push_flat: bool = False
+    # drag flat, wide objects to a region of their own surface with the rim pinched, sliding on the table, instead
+    # of lifting them (`drag`): a rim pinch of LIBERO's 11 g plate grips it but lets it swing down when lifted.
+    # libero_goal 5, seeds 10000-10019, 2026-12-24: 20/20 dragged (129-220 steps, mean 180) vs 13/20 carried
+    drag_flat: bool = True
     push_stall_steps: int = 20  # a push that moved the object < 5 mm in this many steps re-approaches at another contact
     # put things "in" a roofed region through its open side (`insert_side`: libero_10 9, the microwave). It did not
     # work before `widen_door` (seed 10000, 0/2 traces, 2026-12-21: the open door at -1.31 rad leant into the approach
@@ -1253,6 +1257,98 @@ class ScriptedExpert:
         yield from self.move(np.r_[ee[:2] - d * 0.03, ee[2]], None, CLOSE, max_steps=15)
         yield from self.move(np.r_[self.ee()[:2], ee[2] + 0.08], None, OPEN, max_steps=20)
 
+    def _drag_route(self, obj: str, pts: np.ndarray, goal: np.ndarray, half: np.ndarray, grip: np.ndarray,
+                    yaw: float) -> list[np.ndarray]:
+        """Waypoints (xy of the object's centre) from where `obj` (points `pts`) lies into the goal box (centre
+        `goal`, half-extents `half`) for `drag`, its hand gripping at `grip` with finger axis `yaw`. Candidates: an
+        end point on a 3 x 3 grid of the box shrunk by 1.5 cm, reached straight or along x then y or y then x. The
+        route whose swept footprint (a disc of the object's radius) and hand keep furthest from everything else
+        wins (clearance capped at 1.5 cm), then the shortest. Where every candidate runs into something (libero_goal
+        5: the cream cheese box lies between the plate and the region, the bowl on the plate's left), the one that
+        runs in least wins, and the pinched plate shoves what is in the way."""
+        env = self.env
+        c = xy_frame(pts)[0]
+        radius = float(np.max(np.linalg.norm(pts[:, :2] - c, axis=1)))
+        z0, z1 = pts[:, 2].min(), pts[:, 2].max()
+        others = [object_points(env, o) for o in env.raw.objects_dict if o != obj]
+        low = np.concatenate(others) if others else np.zeros((0, 3))
+        low = low[(low[:, 2] < z1 + 0.01) & (low[:, 2] > z0 + 0.003)]  # what the object itself would run into
+        tall = Obstacles(env, self.robot_bodies() | object_bodies(env, obj), min_top=z0 + 0.005)
+        hand0 = self.hand_points(grip, yaw)
+        hand0 = hand0[hand0[:, 2] > z1 + 0.005]  # the hand above the object's top: its fingers travel with it
+        room = np.maximum(half[:2] - 0.015, 0.0)
+        best, best_key = None, None
+        for fx in (-1.0, 0.0, 1.0):
+            for fy in (-1.0, 0.0, 1.0):
+                end = goal[:2] + room * np.array([fx, fy])
+                for kind in ("line", "xy", "yx"):
+                    mid = {"line": [], "xy": [np.array([end[0], c[1]])], "yx": [np.array([c[0], end[1]])]}[kind]
+                    way = [c, *mid, end]
+                    samples = [a + t * (b - a) for a, b in zip(way[:-1], way[1:], strict=True)
+                               for t in np.linspace(0, 1, max(2, int(np.linalg.norm(b - a) / 0.02) + 1))]
+                    clear = 0.015
+                    for q in samples:
+                        if len(low):
+                            clear = min(clear, float(np.min(np.linalg.norm(low[:, :2] - q, axis=1))) - radius)
+                        if len(hand0):
+                            clear = min(clear, tall.clearance(hand0 + np.r_[q - c, 0.0], cap=0.015))
+                    length = sum(float(np.linalg.norm(b - a)) for a, b in zip(way[:-1], way[1:], strict=True))
+                    key = (round(clear, 3), -length)
+                    if best_key is None or key > best_key:
+                        best, best_key = way[1:], key
+        return best
+
+    def drag(self, obj: str, target: str, max_steps: int = 260) -> Iterator[np.ndarray]:
+        """Slide a flat, wide object (a plate) along the table into the `target` region with its rim pinched.
+
+        A rim pinch (`plan_grasp`) of LIBERO's plate grips it, but when lifted the 11 g plate swings about the
+        fingers' two contacts until it hangs from its rim (libero_goal 5: 7 of 20 'could not lift'); sliding needs
+        only a tenth of a newton of pull and no torque. The object's centre follows the waypoints `_drag_route`
+        picks, steered closed loop: each step the hand moves by the centre's error, at the grip's height. A pinch that
+        closed on nothing, or an object that stops following the hand (more than 2 cm off the grip's offset), is
+        released and tried at another side of the rim (3 attempts)."""
+        env, p = self.env, self.p
+        goal, half = site_box(env, target, p.site_sizes)
+        self.rim_tried = []
+        for attempt in range(3):
+            self.phase = f"grasp {obj}" + (f" (attempt {attempt + 1})" if attempt else "")
+            g, yaw, pts = self.plan_grasp(obj)
+            yield from self.travel(np.r_[g[:2], pts[:, 2].max() + p.hover], yaw, OPEN)
+            yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
+            yield from self.grip(CLOSE)
+            if self.gripper_width() < 0.006:  # closed on nothing
+                yield from self.move(np.r_[self.ee()[:2], g[2] + 0.08], yaw, OPEN, max_steps=20)
+                continue
+            pts = object_points(env, obj)
+            route = self._drag_route(obj, pts, goal, half, self.ee(), yaw)
+            offset = self.ee()[:2] - xy_frame(pts)[0]
+            z = self.ee()[2] + 0.003
+            self.phase = f"drag {obj}"
+            lost, steps = False, 0
+            for k, w in enumerate(route):
+                last = k == len(route) - 1
+                while steps < max_steps:
+                    c = xy_frame(object_points(env, obj))[0]
+                    if np.linalg.norm(self.ee()[:2] - c - offset) > 0.02:
+                        lost = True
+                        break
+                    e = w - c
+                    inside = np.all(np.abs(goal[:2] - c) < np.maximum(half[:2] - 0.012, 0.005))
+                    if np.linalg.norm(e) < 0.01 or (last and inside and np.linalg.norm(e) < 0.02):
+                        break
+                    steps += 1
+                    yield self._action(np.r_[self.ee()[:2] + e, z], yaw, CLOSE, 0.5)
+                if lost or steps >= max_steps:
+                    break
+            yield from self.grip(OPEN)
+            yield from self.move(np.r_[self.ee()[:2], self.ee()[2] + 0.08], yaw, OPEN, max_steps=20)
+            if not lost and steps < max_steps:
+                return
+            if steps >= max_steps:
+                self.failed_reason = f"drag of {obj} did not reach {target} in {max_steps} steps"
+                return
+        self.failed_reason = f"could not drag {obj} (3 pinches)"
+
     def _push_contact(self, obj: str, pts: np.ndarray, c, d, avoid=None) -> tuple[float, float, float]:
         """How to push `obj` (points `pts`, centre `c`) along `d`: (signed distance along `d` from its centre to
         the pusher's grip site at contact, grip-site height, finger-axis angle to `d`). Contacts: behind its back
@@ -1295,6 +1391,8 @@ class ScriptedExpert:
         for step in self.plan:
             if step[0] == "pick_place" and self.p.push_flat and self.pushable(step[1], step[2], step[3]):
                 yield from self.push(step[1], step[2])
+            elif step[0] == "pick_place" and self.p.drag_flat and self.pushable(step[1], step[2], step[3]):
+                yield from self.drag(step[1], step[2])
             elif (step[0] == "pick_place" and step[3] == "in" and self.p.side_insert
                   and (side := self._side_opening(step[2])) is not None):
                 yield from self.insert_side(step[1], step[2], side)

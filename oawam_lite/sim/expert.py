@@ -1302,7 +1302,7 @@ class ScriptedExpert:
         """Slide a flat, wide object (a plate) along the table into the `target` region with its rim pinched.
 
         A rim pinch (`plan_grasp`) of LIBERO's plate grips it, but when lifted the 11 g plate swings about the
-        fingers' two contacts until it hangs from its rim (libero_goal 5: 7 of 20 'could not lift'); sliding needs
+        fingers' two contacts until it hangs from its rim (libero_goal 5: 6 of 20 'could not lift'); sliding needs
         only a tenth of a newton of pull and no torque. The object's centre follows the waypoints `_drag_route`
         picks, steered closed loop: each step the hand moves by the centre's error, at the grip's height. A pinch that
         closed on nothing, or an object that stops following the hand (more than 2 cm off the grip's offset), is

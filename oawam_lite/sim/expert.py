@@ -265,6 +265,12 @@ class Obstacles:
         return top
 
 
+def _inside_goal(c: np.ndarray, goal: np.ndarray, half: np.ndarray) -> bool:
+    """Whether a pushed or dragged object's centre `c` (xy) lies 1.2 cm inside a goal box (centre `goal`,
+    half-extents `half`; 5 mm where the box is narrower than that)."""
+    return bool(np.all(np.abs(goal[:2] - c) < np.maximum(half[:2] - 0.012, 0.005)))
+
+
 def _wrap_pi(a: float) -> float:
     """Angle difference of two directions, in [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
@@ -411,6 +417,13 @@ class ScriptedExpert:
         ee = self.ee()
         for _ in range(steps or self.p.grip_steps):
             yield self._action(ee, orient, value, 0.3)
+
+    def close_on(self, g: np.ndarray, yaw: float, top: float) -> Iterator[np.ndarray]:
+        """The approach of every grasp: over grip site `g` at `hover` above `top` (the object's top), down onto `g`
+        at half speed, then close the fingers."""
+        yield from self.travel(np.r_[g[:2], top + self.p.hover], yaw, OPEN)
+        yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
+        yield from self.grip(CLOSE)
 
     # ------------------------------------------------------------ grasp planning
     def plan_grasp(self, name: str) -> tuple[np.ndarray, float, np.ndarray]:
@@ -929,9 +942,7 @@ class ScriptedExpert:
             self.failed_reason = f"no grasp of {obj} that keeps the hand out of {target}"
             return
         g, yaw, _ = grasp
-        yield from self.travel(np.r_[g[:2], pts[:, 2].max() + p.hover], yaw, OPEN)
-        yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
-        yield from self.grip(CLOSE)
+        yield from self.close_on(g, yaw, pts[:, 2].max())
         z_in = side["floor"] + 0.02 + (g[2] - pts[:, 2].min())  # grip height with the object's bottom 2 cm up
         yield from self.move(np.r_[g[:2], max(z_in, g[2] + 0.08)], yaw, CLOSE, vmax=p.v_carry, max_steps=40)
         if object_points(env, obj)[:, 2].min() < pts[:, 2].min() + 0.03:
@@ -1225,7 +1236,7 @@ class ScriptedExpert:
             pts = object_points(env, obj)
             c, z1 = xy_frame(pts)[0], pts[:, 2].max()
             e = goal[:2] - c
-            if np.all(np.abs(e) < np.maximum(half[:2] - 0.012, 0.005)):
+            if _inside_goal(c, goal, half):
                 break
             d = e / max(np.linalg.norm(e), 1e-6)
             rel = self.ee()[:2] - c
@@ -1313,9 +1324,7 @@ class ScriptedExpert:
         for attempt in range(3):
             self.phase = f"grasp {obj}" + (f" (attempt {attempt + 1})" if attempt else "")
             g, yaw, pts = self.plan_grasp(obj)
-            yield from self.travel(np.r_[g[:2], pts[:, 2].max() + p.hover], yaw, OPEN)
-            yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
-            yield from self.grip(CLOSE)
+            yield from self.close_on(g, yaw, pts[:, 2].max())
             if self.gripper_width() < 0.006:  # closed on nothing
                 yield from self.move(np.r_[self.ee()[:2], g[2] + 0.08], yaw, OPEN, max_steps=20)
                 continue
@@ -1333,7 +1342,7 @@ class ScriptedExpert:
                         lost = True
                         break
                     e = w - c
-                    inside = np.all(np.abs(goal[:2] - c) < np.maximum(half[:2] - 0.012, 0.005))
+                    inside = _inside_goal(c, goal, half)
                     if np.linalg.norm(e) < 0.01 or (last and inside and np.linalg.norm(e) < 0.02):
                         break
                     steps += 1
@@ -1493,10 +1502,7 @@ class ScriptedExpert:
             self.phase = f"grasp {obj}" + (f" (attempt {attempt + 1})" if attempt else "")
             g, yaw, pts = self.plan_grasp(obj)
             z0 = pts[:, 2].min()
-            hover = np.r_[g[:2], pts[:, 2].max() + p.hover]
-            yield from self.travel(hover, yaw, OPEN)
-            yield from self.move(g, yaw, OPEN, vmax=0.5, max_steps=40)
-            yield from self.grip(CLOSE)
+            yield from self.close_on(g, yaw, pts[:, 2].max())
             xy, release_z, clear_z = self._target_place(target, pred, pts, g[2], obj)
             lift = np.r_[g[:2], max(clear_z, g[2] + 0.08)]
             yield from self.move(lift, yaw, CLOSE, vmax=p.v_carry, max_steps=40)

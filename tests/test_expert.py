@@ -174,10 +174,11 @@ def test_timeout_names_the_phase_and_the_unmet_goal():
 
 
 @pytest.mark.sim
-def test_open_drawer_first_pushes_the_bowl_out_from_under_the_drawer():
+def test_open_drawer_first_takes_the_bowl_out_from_under_the_drawer():
     """libero_goal 3, seed 10000: the opened top drawer passes 10 cm above the bowl and covers 3 cm of it, where no
-    top-down grasp fits (the task was 1/20). open_drawer pushes the bowl (picked later in the plan) out of the
-    drawer's sweep first, then opens the drawer: the drawer ends open and the bowl's footprint clear of it."""
+    top-down grasp fits (the task was 1/20). open_drawer drags the bowl (picked later in the plan; rim pinched, slid on
+    the table, `ExpertParams.sweep_drag`) out of the drawer's sweep first, then opens the drawer: the drawer ends open
+    and the bowl's footprint clear of it."""
     from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.sim.expert import ScriptedExpert, _geom_points, collision_geoms, object_points
 

@@ -61,6 +61,10 @@ class ExpertParams:
     # of lifting them (`drag`): a rim pinch of LIBERO's 11 g plate grips it but lets it swing down when lifted.
     # libero_goal 5, seeds 10000-10019, 2026-12-24: 20/20 dragged (129-220 steps, mean 180) vs 13/20 carried
     drag_flat: bool = True
+    # take an object out of a drawer's sweep before opening it (libero_goal 3: the bowl under the top drawer) with
+    # `drag` (rim pinched, slid on the table) instead of `push` (closed fingers behind it). An opening over the bowl
+    # and a slide from under it after does not work: the 20 cm hand and the arm above it meet the open drawer
+    sweep_drag: bool = True
     push_stall_steps: int = 20  # a push that moved the object < 5 mm in this many steps re-approaches at another contact
     # put things "in" a roofed region through its open side (`insert_side`: libero_10 9, the microwave). It did not
     # work before `widen_door` (seed 10000, 0/2 traces, 2026-12-21: the open door at -1.31 rad leant into the approach
@@ -681,7 +685,8 @@ class ScriptedExpert:
         later = [step[1] for step in self.plan[self.plan.index(("open_drawer", site)) + 1:] if step[0] == "pick_place"]
         pushed = self._in_sweep(j, opendir, thresh, later)
         for obj, goal_box in pushed:
-            yield from self.push(obj, f"out of the sweep of {site}", max_steps=120, goal_box=goal_box)
+            clear = self.drag if self.p.sweep_drag else self.push
+            yield from clear(obj, f"out of the sweep of {site}", max_steps=120, goal_box=goal_box)
             if self.failed_reason:
                 return
         # after a push the step budget is short (libero_goal 3): one approach waypoint fewer, shorter grips, a 1 cm/step
@@ -1309,7 +1314,7 @@ class ScriptedExpert:
                         best, best_key = way[1:], key
         return best
 
-    def drag(self, obj: str, target: str, max_steps: int = 260) -> Iterator[np.ndarray]:
+    def drag(self, obj: str, target: str, max_steps: int = 260, goal_box=None) -> Iterator[np.ndarray]:
         """Slide a flat, wide object (a plate) along the table into the `target` region with its rim pinched.
 
         A rim pinch (`plan_grasp`) of LIBERO's plate grips it, but when lifted the 11 g plate swings about the
@@ -1317,9 +1322,10 @@ class ScriptedExpert:
         only a tenth of a newton of pull and no torque. The object's centre follows the waypoints `_drag_route`
         picks, steered closed loop: each step the hand moves by the centre's error, at the grip's height. A pinch that
         closed on nothing, or an object that stops following the hand (more than 2 cm off the grip's offset), is
-        released and tried at another side of the rim (3 attempts)."""
+        released and tried at another side of the rim (3 attempts). `goal_box` (centre (3,), half-extents (3,))
+        replaces the target site's box, as in `push`."""
         env, p = self.env, self.p
-        goal, half = site_box(env, target, p.site_sizes)
+        goal, half = site_box(env, target, p.site_sizes) if goal_box is None else goal_box
         self.rim_tried = []
         for attempt in range(3):
             self.phase = f"grasp {obj}" + (f" (attempt {attempt + 1})" if attempt else "")

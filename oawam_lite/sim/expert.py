@@ -689,8 +689,8 @@ class ScriptedExpert:
             yield from clear(obj, f"out of the sweep of {site}", max_steps=120, goal_box=goal_box)
             if self.failed_reason:
                 return
-        # after a push the step budget is short (libero_goal 3): one approach waypoint fewer, shorter grips, a 1 cm/step
-        # pull. Not the default: on libero_goal 0 (middle drawer) the fast pull lost the handle in 11/20 seeds
+        # after clearing the sweep the step budget is short (libero_goal 3): one approach waypoint fewer, shorter grips,
+        # a 1 cm/step pull. Not the default: on libero_goal 0 (middle drawer) the fast pull lost the handle in 11/20 seeds
         fast = bool(pushed)
         self.phase = f"open {site}"
         b = m.jnt_bodyid[j]

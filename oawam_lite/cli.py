@@ -1,4 +1,4 @@
-"""`oawam` command line: demos | expert | vq | cache | train | train-all | eval | set-inference | eval-plan | tables |
+"""`oawam` command line: demos | expert | vq | cache | same-inputs | train | train-all | eval | set-inference | eval-plan | tables |
 report | bench.
 
 Each subcommand is a thin wrapper over one library function (imported lazily so
@@ -49,6 +49,28 @@ def _cmd_cache(a: argparse.Namespace) -> None:
 
     cfg = get_config(a.preset)
     build_cache(dataclasses.replace(cfg, **_parse_sets(cfg, a.set or [])))
+
+
+def _cmd_same_inputs(a: argparse.Namespace) -> None:
+    import pandas as pd
+
+    from .results import append_rows
+    from .same_inputs import COLUMNS, check, summary
+
+    cfg = get_config(a.preset)
+    switch = _parse_sets(cfg, a.set or [])
+    df = check(a.preset, switch, suite=a.suite, tasks=_ints(a.tasks) or range(cfg.tasks_per_suite),
+               evals=not a.demos_only)
+    out = Path(a.out)
+    if out.exists():  # a rerun of the same setting replaces its rows, other settings' rows are kept
+        old = pd.read_csv(out, keep_default_na=False)
+        keep = old[old["setting"] != df["setting"].iloc[0]] if len(df) else old
+        out.unlink()
+        if len(keep):
+            append_rows(out, keep.to_dict("records"), COLUMNS)
+    append_rows(out, df.to_dict("records"), COLUMNS)
+    print(summary(df).to_string(index=False))
+    print(f"[same-inputs] {len(df)} rows -> {out}")
 
 
 def _cmd_train(a: argparse.Namespace) -> None:
@@ -206,6 +228,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a config field for the perception, e.g. pose_source=camera (a non-privileged setting: its "
                         "cache goes to data/cache/<preset>__pose_source-camera, beside the default one)")
     s.set_defaults(fn=_cmd_cache)
+
+    s = sub.add_parser("same-inputs", help="which demos and attribution episodes a perception switch changes "
+                       "(oawam_lite.same_inputs)")
+    preset(s)
+    s.add_argument("--set", action="append", metavar="KEY=VALUE", required=True,
+                   help="the switch, e.g. slot_source=visible or roles_from=instruction")
+    s.add_argument("--suite", default="libero_object")
+    s.add_argument("--tasks", default=None, help="comma-separated task ids (default: the preset's)")
+    s.add_argument("--demos-only", action="store_true", help="check the training demos only, not the episodes")
+    s.add_argument("--out", required=True, help="CSV of one row per episode (a rerun replaces the setting's rows)")
+    s.set_defaults(fn=_cmd_same_inputs)
 
     s = sub.add_parser("train", help="train one stage of one variant")
     preset(s)

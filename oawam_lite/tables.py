@@ -666,6 +666,43 @@ def _gain(a: pd.DataFrame, b: pd.DataFrame) -> str:
     return text
 
 
+def _switch_coverage(results: Path, cells: dict) -> list[str]:
+    """The attribution table's section on the switches that act at reset (`same_inputs`): per setting, how many
+    training demos and attribution episodes read other inputs than the privileged ones, whose checkpoints are the
+    privileged weights relabeled, and how many unchanged episodes gave the privileged row exactly."""
+    from .same_inputs import matches, summary
+
+    path = results / NONPRIV_FOLDER / "inputs.csv"
+    if not path.exists():
+        return []
+    try:
+        inputs = pd.read_csv(path, keep_default_na=False)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError) as e:
+        return [f"_`{path.name}` cannot be read ({e}); `oawam same-inputs` writes it again._", ""]
+    if not len(inputs):
+        return []
+    out = ["## Which episodes a switch changes", "",
+           "A switch that acts only when an episode starts (`slot_source`, `roles_from`) is checked on every training "
+           "demo and every episode above (`oawam same-inputs`, `oawam_lite/same_inputs.py`): the fields of the "
+           "episode state that differ from the privileged one, and the objects unseen in the first frame. Where no "
+           "training demo differs, training with the switch reads the same cache to the bit, so its V0 and V2 are "
+           "the privileged chain's weights relabeled (meta.json `relabeled`) and only the evaluation runs with the "
+           "switch.", "", markdown_table(summary(inputs)), ""]
+    for (v, inp), c in cells.items():
+        if v == "holistic" or inp == _PRIVILEGED or (v, _PRIVILEGED) not in cells:
+            continue
+        own = inputs[inputs["setting"] == inp]
+        if not len(own):
+            continue
+        ref = pd.concat([cells[(v, _PRIVILEGED)][k] for k in ("in distribution", "camera 1,3,5")])
+        got = pd.concat([c[k] for k in ("in distribution", "camera 1,3,5")])
+        m = matches(got, ref, own)
+        miss = "" if not m["differ"] else f" (differ: {m['differ'][:5]})"
+        out += [f"- {v}, {inp}: of its {m['of']} episodes whose first frame reads the privileged inputs, {m['same']} "
+                f"give the privileged row's success and steps exactly{miss}.", ""]
+    return out
+
+
 def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> str:
     """How much of V0's camera robustness comes from the OA constraint (V0 - V2, the paper's decomposition) and how
     much from the privileged inputs the kit gives its slots (privileged - non-privileged, the same variant): success
@@ -750,6 +787,7 @@ def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> s
         srcs = sorted({(f"{NONPRIV_FOLDER}/" if fo == NONPRIV_FOLDER else "") + str(f)
                        for fo, f in zip(used["folder"], used.get("source_file", ["?"] * len(used)), strict=True)})
         lines += [f"Sources: {len(used)} rows of {', '.join(f'`{n}`' for n in srcs)}.", ""]
+    lines += _switch_coverage(Path(results), cells)
     def pa(col: str, row: str) -> float:
         return _paper("ablation_oa", col, row)
 

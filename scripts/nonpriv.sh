@@ -5,6 +5,9 @@
 #
 #   bash scripts/nonpriv.sh [pose_source=camera]      (any one config field of config.PRIVILEGED_INPUTS)
 #
+# A switch that acts only at reset (slot_source, roles_from) is first checked on every training demo and every
+# episode below (`oawam same-inputs`, ~5 min on one core): where no training demo reads other inputs, V0 and V2
+# are the privileged chain's weights relabeled (`same_inputs.relabel`) and only the evaluation runs with the switch.
 # Every step is resumable and skips what is done: the setting's own perception cache (data/cache/lite__<field>-
 # <value>), the chains under torchrun on both cores (data/checkpoints/nonpriv_<field>-<value>, V0's Stage 0
 # shared with V2 as in the shipped plan), then the cells: in distribution (10 tasks x init 0-9) and the camera
@@ -27,16 +30,34 @@ DATA=${OAWAM_DATA:-data}
 ROOT=$DATA/checkpoints/nonpriv_$TAG
 RES=$DATA/results/regen
 TASKS=0,1,2,3,4,5,6,7,8,9
+WORKERS=${WORKERS:-2}  # evaluation processes (one per core)
 last() { ls -d "$1"/lite_"$2"_stage2_x5 2>/dev/null || true; }  # the fifth Stage-II cycle of variant $2 under $1
 
-[[ -f $DATA/cache/${P}__$TAG/index.json ]] || OMP_NUM_THREADS=2 $OAWAM cache --preset $P --set "$SET"
-OMP_NUM_THREADS=1 .venv/bin/torchrun --nproc_per_node 2 -m oawam_lite.cli train-all --preset $P --variants V0,V2 \
-  --set "$SET" --root "$ROOT"
+INPUTS=$RES/nonpriv/inputs.csv  # which demos and episodes a switch acting at reset changes (oawam_lite.same_inputs)
+SAME=0
+if [[ $SET != pose_source=* ]]; then
+  have() { .venv/bin/python -c "import sys, pandas as pd; d = pd.read_csv('$INPUTS', keep_default_na=False)
+sys.exit(0 if ((d['setting'] == '$SET') & (d['where'] == 'eval')).any() else 1)" 2>/dev/null; }
+  have || OMP_NUM_THREADS=1 $OAWAM same-inputs --preset $P --set "$SET" --out "$INPUTS"
+  SAME=$(.venv/bin/python -c "import pandas as pd; d = pd.read_csv('$INPUTS', keep_default_na=False)
+d = d[(d['setting'] == '$SET') & (d['where'] == 'demo')]; print(int(len(d) > 0 and (d['differs'] == '').all()))")
+fi
+if [[ $SAME == 1 ]]; then  # every training demo reads the privileged inputs: the privileged chain is this training
+  for v in V0 V2; do
+    [[ -d $ROOT/lite_${v}_stage2_x5 ]] || .venv/bin/python -c "from oawam_lite.same_inputs import relabel
+relabel('$DATA/checkpoints/regen/lite_${v}_stage2_x5', '$ROOT/lite_${v}_stage2_x5', {'${SET%%=*}': '${SET#*=}'}, '$INPUTS')"
+  done
+  echo "[nonpriv] $SET changes no training demo ($INPUTS): V0 and V2 keep the privileged weights, relabeled"
+else
+  [[ -f $DATA/cache/${P}__$TAG/index.json ]] || OMP_NUM_THREADS=2 $OAWAM cache --preset $P --set "$SET"
+  OMP_NUM_THREADS=1 .venv/bin/torchrun --nproc_per_node 2 -m oawam_lite.cli train-all --preset $P --variants V0,V2 \
+    --set "$SET" --root "$ROOT"
+fi
 export OMP_NUM_THREADS=1
 for v in V0 V2; do
   ck=$(last "$ROOT" $v)
-  $OAWAM eval --checkpoint "$ck" --episodes 10 --tasks $TASKS --workers 2 --out "$RES/nonpriv/eval_${v}_${TAG}_libero_object.csv"
-  $OAWAM eval --checkpoint "$ck" --axis camera --levels 1,3,5 --episodes 5 --tasks $TASKS --workers 2 \
+  $OAWAM eval --checkpoint "$ck" --episodes 10 --tasks $TASKS --workers $WORKERS --out "$RES/nonpriv/eval_${v}_${TAG}_libero_object.csv"
+  $OAWAM eval --checkpoint "$ck" --axis camera --levels 1,3,5 --episodes 5 --tasks $TASKS --workers $WORKERS \
     --out "$RES/nonpriv/eval_${v}_${TAG}_libero_object.csv"
 done
 for v in V0 V2 holistic; do  # the privileged cells of the same table, from the same sampler as the chains above
@@ -49,8 +70,8 @@ for v in V0 V2 holistic; do  # the privileged cells of the same table, from the 
     exit 2
   fi
   # in distribution too: regen V0's and holistic's rows from A^0 = 0 start empty after the switch of 2026-12-23
-  $OAWAM eval --checkpoint "$ck" --episodes 10 --tasks $TASKS --workers 2 --out "$RES/eval_${v}_libero_object.csv"
-  $OAWAM eval --checkpoint "$ck" --axis camera --levels 1,3,5 --episodes 5 --tasks $TASKS --workers 2 \
+  $OAWAM eval --checkpoint "$ck" --episodes 10 --tasks $TASKS --workers $WORKERS --out "$RES/eval_${v}_libero_object.csv"
+  $OAWAM eval --checkpoint "$ck" --axis camera --levels 1,3,5 --episodes 5 --tasks $TASKS --workers $WORKERS \
     --out "$RES/eval_${v}_libero_object.csv"
 done
 .venv/bin/python -c "from pathlib import Path; from oawam_lite.tables import write_tables; write_tables(Path('$RES'), Path('reports/regen'))"

@@ -340,3 +340,83 @@ def test_libero_camera_poses_move_with_the_camera_sim_poses_do_not(parts):
     moved = torch.stack([(f1["pose"][j, :3] - f["pose"][k, :3]).norm() for k, j in both])
     assert (moved > 0.05).all(), moved
     torch.testing.assert_close(out["sim", "after"][1]["pose"], out["sim", "before"][1]["pose"], atol=1e-6, rtol=0)
+
+
+# ---- same_inputs: which episodes a switch acting at reset changes ---------------------------------------------
+def test_same_inputs_state_differs_only_where_the_switch_acts(parts):
+    from oawam_lite.same_inputs import differences, episode_state
+
+    cfg = parts[0]
+    ep = fake_episode(cfg, n_frames=2, seed=1, n_objects=4)
+    obs = copy.deepcopy(ep["obs"][0])
+    sim, vis = _per(parts), _per(parts, slot_source="visible")
+    sim.reset(obs, bddl=ep["bddl"])
+    vis.reset(obs, bddl=ep["bddl"])
+    assert differences(episode_state(sim), episode_state(vis)) == []  # every object seen: the same episode state
+    names = obs["seg_names"]
+    obs["seg"][obs["seg"] == names.index("milk_1")] = 0
+    sim.reset(obs, bddl=ep["bddl"])
+    vis.reset(obs, bddl=ep["bddl"])
+    assert "slot_names" in differences(episode_state(sim), episode_state(vis))
+    state = episode_state(sim)
+    other = dict(state, addr_in=state["addr_in"] + 1)
+    assert differences(state, other) == ["addr_in"]
+
+
+def _inputs_csv(tmp_path, differs):
+    import pandas as pd
+
+    from oawam_lite.same_inputs import COLUMNS
+
+    rows = [dict(setting="slot_source=visible", where="demo", suite="libero_object", task=0, axis="none", level=0,
+                 episode=f"t0:{i}", differs=d, unseen="", warning="") for i, d in enumerate(differs)]
+    rows.append(dict(setting="slot_source=visible", where="eval", suite="libero_object", task=0, axis="camera", level=3,
+                     episode=0, differs="slot_names", unseen="butter_1", warning=""))
+    path = tmp_path / "inputs.csv"
+    pd.DataFrame(rows, columns=COLUMNS).to_csv(path, index=False)
+    return path
+
+
+def test_relabel_ships_privileged_weights_only_where_no_training_demo_differs(tmp_path):
+    from oawam_lite import checkpoint as ckpt
+    from oawam_lite.model import OAWAM
+    from oawam_lite.same_inputs import relabel
+
+    cfg = get_config("debug", stage=2)
+    torch.manual_seed(0)
+    meta = {"preset": "debug", "variant": "V0", "stage": 2, "step": 1, "config": dataclasses.asdict(cfg)}
+    src = ckpt.save(tmp_path / "priv", OAWAM(cfg).state_dict(), meta)
+    switch = {"slot_source": "visible"}
+    with pytest.raises(ValueError, match="1 of 2 training demos read other inputs"):
+        relabel(src, tmp_path / "bad", switch, _inputs_csv(tmp_path, ["", "slot_names"]))
+    assert not (tmp_path / "bad").exists()
+    dst = relabel(src, tmp_path / "vis", switch, _inputs_csv(tmp_path, ["", ""]))
+    new, old = ckpt.read_meta(dst), ckpt.read_meta(src)
+    assert new["weights_sha256"] == old["weights_sha256"] and ckpt._sha256(dst / ckpt.WEIGHTS) == old["weights_sha256"]
+    assert new["config"]["slot_source"] == "visible" and old["config"]["slot_source"] == "sim"
+    assert new["relabeled"]["demos"] == 2 and new["relabeled"]["from"] == str(src)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        loaded, _ = ckpt.load_model(dst)
+    assert loaded.cfg.slot_source == "visible"  # the evaluation perceives with the switch
+    with pytest.raises(FileExistsError):
+        relabel(src, dst, switch, _inputs_csv(tmp_path, ["", ""]))
+    with pytest.raises(ValueError, match="not trained with the privileged inputs"):
+        relabel(dst, tmp_path / "again", switch, _inputs_csv(tmp_path, ["", ""]))
+
+
+def test_matches_counts_only_unchanged_episodes(tmp_path):
+    import pandas as pd
+
+    from oawam_lite.same_inputs import matches
+
+    inputs = pd.read_csv(_inputs_csv(tmp_path, [""]), keep_default_na=False)
+    inputs = pd.concat([inputs, inputs.iloc[[-1]].assign(episode=1, differs="", unseen="")], ignore_index=True)
+    key = dict(task=0, axis="camera", level=3)
+    ref = pd.DataFrame([dict(key, init_state=0, success=True, steps=150), dict(key, init_state=1, success=False,
+                                                                               steps=280)])
+    got = pd.DataFrame([dict(key, init_state=0, success=False, steps=280), dict(key, init_state=1, success=False,
+                                                                                steps=280)])
+    assert matches(got, ref, inputs) == {"same": 1, "of": 1, "differ": []}  # init 0's first frame changed
+    got.loc[1, "steps"] = 279
+    assert matches(got, ref, inputs)["differ"] == [dict(key, init_state=1)]

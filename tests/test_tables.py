@@ -547,6 +547,38 @@ def test_attribution_splits_the_oa_constraint_from_the_privileged_inputs(tmp_pat
     assert "LP camera 60.5 -> 80.5" in text  # the paper's numbers, read from its CSV, labelled as the paper's
 
 
+def test_attribution_counts_the_episodes_a_switch_changes(tmp_path):
+    import pandas as pd
+
+    from oawam_lite.results import NONPRIV_FOLDER
+    from oawam_lite.same_inputs import COLUMNS
+    from oawam_lite.tables import table_attribution
+
+    cks = tmp_path / "ck"
+    v0 = _ck(cks, "V0_priv")
+    v0v = _ck(cks, "V0_vis", slot_source="visible")
+    res = tmp_path / "results"
+    append_rows(res / "eval_V0.csv", _cam_rows(v0, "V0", 40, 50), COLS)
+    append_rows(res / NONPRIV_FOLDER / "eval_V0_vis.csv", _cam_rows(v0v, "V0", 38, 50), COLS)
+    # the check: episode 38's first frame reads other inputs under the switch, the other 49 the same
+    rows = [dict(setting="slot_source=visible", where="demo", suite="libero_object", task=0, axis="none", level=0,
+                 episode="d0", differs="", unseen="", warning="")]
+    rows += [dict(setting="slot_source=visible", where="eval", suite="libero_object", task=e % 3, axis="camera",
+                  level=1, episode=e, differs="slot_names" if e == 38 else "", unseen="milk_1" if e == 38 else "",
+                  warning="") for e in range(50)]
+    pd.DataFrame(rows, columns=COLUMNS).to_csv(res / NONPRIV_FOLDER / "inputs.csv", index=False)
+    ro, _ = load_results(res)["rollouts"]
+    ro_np, _ = load_results(res / NONPRIV_FOLDER)["rollouts"]
+    assert len(ro_np) == 50  # the check's CSV is not read as rollout rows
+    text = table_attribution(ro, ro_np, res)
+    assert "## Which episodes a switch changes" in text
+    assert "| slot_source=visible | camera 1 | 50 | 1 | 1 |" in text and "| training demos | 1 | 0 | 0 |" in text
+    # init 38 is left out (its inputs changed); init 39 succeeded with the privileged inputs only: 48 of 49 match
+    assert ("V0, slot_source=visible: of its 49 episodes whose first frame reads the privileged inputs, 48 give the "
+            "privileged row's success and steps exactly") in text
+    assert "'init_state': 39" in text
+
+
 def test_attribution_without_rows_says_what_to_run(tmp_path):
     from oawam_lite.tables import table_attribution
 

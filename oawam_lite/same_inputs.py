@@ -1,0 +1,191 @@
+"""Which episodes a perception switch changes (issue 13's `slot_source`, `roles_from`, `pose_source`).
+
+A switch of config.PRIVILEGED_INPUTS acts through `EpisodePerception.reset` alone where it does not touch the
+per-frame pose: after reset, every frame's slots follow from the observation and the episode state that reset
+fixed (slot order, phrases and labels, named flags, roles, the distractor mask, the surface height, addr_in).
+`check` compares that state under the privileged config and under the switch on
+
+- every training demonstration of the preset (its first frame after the settle no-ops, as the cache starts), and
+- every episode of the attribution table's cells (`scripts/nonpriv.sh`): in distribution, tasks x init states
+  0..9, and the camera axis at levels 1, 3, 5, tasks x init states 0..4, each from the episode's own settled
+  first observation (`evaluate.run_episode`, run seed 0, with no policy step).
+
+One row per episode: where ("demo" / "eval"), task, axis, level, episode (the demo's key or the init state), the
+fields that differ ('' where none), the objects unseen in the first frame, the switch's warnings.
+
+Where no training demonstration differs, training with the switch reads the same cache to the bit as the
+privileged training: `relabel` then ships the privileged weights under the switch's config (meta.json records
+where they come from and why) instead of a second training of ~2 h per variant. The evaluation still runs with
+the switch on; episodes whose first frame the check finds unchanged must then give the privileged rows exactly
+(episodes are deterministic per seed), which `matches` counts.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from .config import PRIVILEGED_INPUTS, get_config, nonprivileged
+
+COLUMNS = ["setting", "where", "suite", "task", "axis", "level", "episode", "differs", "unseen", "warning"]
+# the attribution table's cells (scripts/nonpriv.sh): (axis, level, init states), run seed 0
+CELLS = (("none", 0, 10), ("camera", 1, 5), ("camera", 3, 5), ("camera", 5, 5))
+_FIELDS = ("slot_names", "slot_phrases", "named", "role_target", "distractor_mask", "surface_z")
+
+
+def episode_state(p) -> dict:
+    """The per-episode state an `EpisodePerception` fixed at reset (every later frame follows from it)."""
+    return {"slot_names": list(p.slot_names), "slot_phrases": list(p.slot_phrases), "named": list(p.named),
+            "role_target": p.role_target.tolist(), "distractor_mask": p.distractor_mask.tolist(),
+            "surface_z": float(p.surface_z), "addr_in": p.addr_in.clone()}
+
+
+def differences(a: dict, b: dict) -> list[str]:
+    """The fields of two `episode_state`s that differ (addr_in only where nothing else does)."""
+    diff = [f for f in _FIELDS if a[f] != b[f]]
+    if not diff and not torch.equal(a["addr_in"], b["addr_in"]):
+        diff.append("addr_in")
+    return diff
+
+
+def _setting(switch: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in switch.items())
+
+
+def check(preset: str, switch: dict, suite: str = "libero_object", tasks=range(10), evals: bool = True,
+          progress=print) -> pd.DataFrame:
+    """Compare the privileged and the switched episode state on every demo and attribution episode (rows above)."""
+    from .data import list_demos, read_demo
+    from .dataset import demo_observations, demos_dir, settle_frames
+    from .perception import EpisodePerception
+    from .sim.env import resolve_task
+    from .vq import load_vq
+
+    if not nonprivileged(switch) or set(switch) - set(PRIVILEGED_INPUTS):
+        raise ValueError(f"same_inputs.check: give non-privileged values of {sorted(PRIVILEGED_INPUTS)}, got {switch}")
+    base = get_config(preset)
+    cfg = get_config(preset, **switch)
+    if cfg.pose_source != base.pose_source:
+        raise ValueError("same_inputs.check: pose_source=camera changes every frame's pose, not only the episode "
+                         "state fixed at reset; it is trained, not checked (scripts/nonpriv.sh)")
+    vq = load_vq(base)
+    ref, alt = EpisodePerception(base, vq), EpisodePerception(cfg, vq)
+    setting, rows = _setting(switch), []
+
+    def compare(obs, task: int, where: str, axis: str, level: int, episode) -> None:
+        ref.reset(obs, suite, task)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            alt.reset(obs, suite, task)
+        seg0, names = np.asarray(obs["seg"]), list(obs["seg_names"])
+        unseen = [n for n in ref.slot_names[1:] if n and (n not in names or not (seg0 == names.index(n)).any())]
+        rows.append(dict(setting=setting, where=where, suite=suite, task=task, axis=axis, level=level,
+                         episode=episode, differs=";".join(differences(episode_state(ref), episode_state(alt))),
+                         unseen=";".join(unseen), warning=" | ".join(str(w.message) for w in caught)))
+
+    t0 = time.time()
+    for path, i in list_demos(demos_dir(preset, suite)):
+        demo = read_demo(path, i)
+        task, _ = resolve_task(suite, demo["task_name"] or Path(path).name.replace("_demo.hdf5", ""))
+        if task in tasks:
+            compare(demo_observations(demo)[settle_frames(demo["actions"])], task, "demo", "none", 0,
+                    f"{Path(path).stem}:{i}")
+    progress(f"[same-inputs] {setting}: {len(rows)} demos in {time.time() - t0:.0f} s")
+    if evals:
+        from .evaluate import _make_env, episode_seed, run_episode
+
+        class _FirstFrame:  # a policy that only looks at the episode's first observation
+            def reset(self, obs, suite_, task_, seed=None):
+                compare(obs, task_, "eval", self.axis, self.level, self.init)
+
+            def episode_info(self):
+                return {}
+
+            def needs_frame(self, step):
+                return True
+
+        probe = _FirstFrame()
+        for t in tasks:
+            for axis, level, n in CELLS:
+                env = _make_env(suite, t, base, axis, level, 0)
+                try:
+                    for e in range(n):
+                        probe.axis, probe.level, probe.init = axis, level, e
+                        run_episode(env, probe, suite, t, e, episode_seed(0, suite, t, axis, level, e), 0)
+                finally:
+                    env.close()
+            progress(f"[same-inputs] {setting}: task {t} evaluated ({time.time() - t0:.0f} s)")
+    return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def summary(df: pd.DataFrame) -> pd.DataFrame:
+    """Per setting and group (training demos; in distribution; camera level k): episodes, how many differ, how
+    many have an object unseen in their first frame."""
+    d = df.fillna("")
+    group = np.where(d["where"] == "demo", "training demos",
+                     np.where(d["axis"] == "none", "in distribution", "camera " + d["level"].astype(str)))
+    d = d.assign(group=group, differ=d["differs"].astype(str) != "", hidden=d["unseen"].astype(str) != "")
+    out = d.groupby(["setting", "group"], sort=False).agg(episodes=("differ", "size"), differ=("differ", "sum"),
+                                                         unseen=("hidden", "sum")).reset_index()
+    return out
+
+
+def relabel(src: Path | str, dst: Path | str, switch: dict, check_csv: Path | str) -> Path:
+    """Ship the privileged checkpoint `src` as the switch's checkpoint `dst` where no training demo differs.
+
+    The weights and the train log are copied unchanged (same sha256); meta.json gets the switch in its config and
+    'relabeled' = {from, switch, check, demos, why}. Refuses (ValueError) where the check CSV lacks the
+    switch's demo rows or any of them differs: then the switch changes the training inputs and must be trained.
+    """
+    from .checkpoint import META, read_meta, resolve
+
+    src, dst = resolve(src), Path(dst)
+    df = pd.read_csv(check_csv, keep_default_na=False)
+    setting = _setting(switch)
+    demos = df[(df["setting"] == setting) & (df["where"] == "demo")]
+    if not len(demos):
+        raise ValueError(f"relabel: {check_csv} has no training-demo rows of {setting}; run `oawam same-inputs` first")
+    changed = demos[demos["differs"].astype(str) != ""]
+    if len(changed):
+        raise ValueError(f"relabel: {len(changed)} of {len(demos)} training demos read other inputs under {setting} "
+                         f"(first: {changed['episode'].iloc[0]}): train the switch, do not relabel")
+    meta = read_meta(src)
+    cfg = meta.get("config")
+    if not isinstance(cfg, dict):
+        raise ValueError(f"relabel: {src} records no config in meta.json")
+    if nonprivileged(cfg):
+        raise ValueError(f"relabel: {src} was not trained with the privileged inputs")
+    if dst.exists():
+        raise FileExistsError(f"relabel: {dst} exists; remove it first")
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    cfg.update(switch)
+    meta["relabeled"] = {"from": str(src), "switch": switch, "check": str(check_csv), "demos": int(len(demos)),
+                         "why": f"every one of the {len(demos)} training demos reads the same inputs under {setting} "
+                                "as under the privileged setting, so its training is the privileged training; the "
+                                "switch acts at evaluation"}
+    (tmp / META).write_text(json.dumps(meta, indent=1))
+    tmp.rename(dst)
+    return dst
+
+
+def matches(rows: pd.DataFrame, ref: pd.DataFrame, inputs: pd.DataFrame) -> dict:
+    """Of the episodes in `rows` (a switch's rollout rows) whose first frame `inputs` (the check) finds unchanged,
+    how many give the privileged `ref` rows' success and steps exactly. {'same': k, 'of': n, 'differ': [...]}"""
+    key = ["task", "axis", "level", "init_state"]
+    ev = inputs[inputs["where"] == "eval"].rename(columns={"episode": "init_state"})
+    ev = ev.assign(init_state=ev["init_state"].astype(int), same_inputs=ev["differs"].fillna("").astype(str) == "")
+    a = rows.merge(ref, on=key, suffixes=("", "_ref")).merge(ev[key + ["same_inputs"]], on=key)
+    a = a[a["same_inputs"]]
+    same = (a["success"].astype(str).str.lower() == a["success_ref"].astype(str).str.lower()) & \
+           (a["steps"] == a["steps_ref"])
+    return {"same": int(same.sum()), "of": int(len(a)),
+            "differ": a.loc[~same, key].to_dict("records")}

@@ -58,13 +58,14 @@ def _cmd_same_inputs(a: argparse.Namespace) -> None:
     from .same_inputs import COLUMNS, check, summary
 
     cfg = get_config(a.preset)
-    switch = _parse_sets(cfg, a.set or [])
+    switch, base = _parse_sets(cfg, a.set or []), _parse_sets(cfg, a.base or [])
     df = check(a.preset, switch, suite=a.suite, tasks=_ints(a.tasks) or range(cfg.tasks_per_suite),
-               evals=not a.demos_only)
+               evals=not a.demos_only, base=base)
     out = Path(a.out)
-    if out.exists():  # a rerun of the same setting replaces its rows, other settings' rows are kept
+    if out.exists():  # a rerun of the same comparison replaces its rows, the other comparisons' rows are kept
         old = pd.read_csv(out, keep_default_na=False)
-        keep = old[old["setting"] != df["setting"].iloc[0]] if len(df) else old
+        same = (old["setting"] == df["setting"].iloc[0]) & (old["against"] == df["against"].iloc[0]) if len(df) else False
+        keep = old[~same] if len(df) else old
         out.unlink()
         if len(keep):
             append_rows(out, keep.to_dict("records"), COLUMNS)
@@ -234,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     preset(s)
     s.add_argument("--set", action="append", metavar="KEY=VALUE", required=True,
                    help="the switch, e.g. slot_source=visible or roles_from=instruction")
+    s.add_argument("--base", action="append", metavar="KEY=VALUE",
+                   help="the setting both sides share, e.g. pose_source=camera (default: the privileged inputs)")
     s.add_argument("--suite", default="libero_object")
     s.add_argument("--tasks", default=None, help="comma-separated task ids (default: the preset's)")
     s.add_argument("--demos-only", action="store_true", help="check the training demos only, not the episodes")

@@ -34,7 +34,7 @@ import torch
 
 from .config import PRIVILEGED_INPUTS, get_config, nonprivileged
 
-COLUMNS = ["setting", "where", "suite", "task", "axis", "level", "episode", "differs", "unseen", "warning"]
+COLUMNS = ["setting", "against", "where", "suite", "task", "axis", "level", "episode", "differs", "unseen", "warning"]
 # the attribution table's cells (scripts/nonpriv.sh): (axis, level, init states), run seed 0
 CELLS = (("none", 0, 10), ("camera", 1, 5), ("camera", 3, 5), ("camera", 5, 5))
 _FIELDS = ("slot_names", "slot_phrases", "named", "role_target", "distractor_mask", "surface_z")
@@ -55,29 +55,37 @@ def differences(a: dict, b: dict) -> list[str]:
     return diff
 
 
-def _setting(switch: dict) -> str:
-    return ", ".join(f"{k}={v}" for k, v in switch.items())
+def setting(inputs: dict) -> str:
+    """The label of a perception setting, as the attribution table names it ('pose_source=camera, slot_source=
+    visible'; fields in config.PRIVILEGED_INPUTS order); 'privileged' for the defaults."""
+    diff = nonprivileged(inputs)
+    return ", ".join(f"{k}={diff[k]}" for k in PRIVILEGED_INPUTS if k in diff) or "privileged"
 
 
 def check(preset: str, switch: dict, suite: str = "libero_object", tasks=range(10), evals: bool = True,
-          progress=print) -> pd.DataFrame:
-    """Compare the privileged and the switched episode state on every demo and attribution episode (rows above)."""
+          base: dict | None = None, progress=print) -> pd.DataFrame:
+    """Compare the episode state of `base` (default: the privileged inputs; `{'pose_source': 'camera'}` for the
+    camera-frame pose) with that of `base` + `switch` on every demo and attribution episode (rows above). The
+    rows' `setting` names base + switch, `against` names base."""
     from .data import list_demos, read_demo
-    from .dataset import demo_observations, demos_dir, settle_frames
+    from .dataset import demo_observations, demos_dir, render_depths, settle_frames
     from .perception import EpisodePerception
     from .sim.env import resolve_task
     from .vq import load_vq
 
-    if not nonprivileged(switch) or set(switch) - set(PRIVILEGED_INPUTS):
-        raise ValueError(f"same_inputs.check: give non-privileged values of {sorted(PRIVILEGED_INPUTS)}, got {switch}")
-    base = get_config(preset)
-    cfg = get_config(preset, **switch)
-    if cfg.pose_source != base.pose_source:
+    base = dict(base or {})
+    if not nonprivileged(switch) or set(switch) - set(PRIVILEGED_INPUTS) or set(switch) & set(base):
+        raise ValueError(f"same_inputs.check: give non-privileged values of {sorted(PRIVILEGED_INPUTS)} outside the "
+                         f"base {base}, got {switch}")
+    if "pose_source" in switch:
         raise ValueError("same_inputs.check: pose_source=camera changes every frame's pose, not only the episode "
-                         "state fixed at reset; it is trained, not checked (scripts/nonpriv.sh)")
-    vq = load_vq(base)
-    ref, alt = EpisodePerception(base, vq), EpisodePerception(cfg, vq)
-    setting, rows = _setting(switch), []
+                         "state fixed at reset; it is trained, not checked (scripts/nonpriv.sh); give it as the base")
+    ref_cfg = get_config(preset, **base)
+    cfg = get_config(preset, **base, **switch)
+    depth = ref_cfg.pose_source == "camera"  # the first frame's back-projection needs the rendered depth
+    vq = load_vq(ref_cfg)
+    ref, alt = EpisodePerception(ref_cfg, vq), EpisodePerception(cfg, vq)
+    label, against, rows = setting({**base, **switch}), setting(base), []
 
     def compare(obs, task: int, where: str, axis: str, level: int, episode) -> None:
         ref.reset(obs, suite, task)
@@ -86,18 +94,34 @@ def check(preset: str, switch: dict, suite: str = "libero_object", tasks=range(1
             alt.reset(obs, suite, task)
         seg0, names = np.asarray(obs["seg"]), list(obs["seg_names"])
         unseen = [n for n in ref.slot_names[1:] if n and (n not in names or not (seg0 == names.index(n)).any())]
-        rows.append(dict(setting=setting, where=where, suite=suite, task=task, axis=axis, level=level,
+        rows.append(dict(setting=label, against=against, where=where, suite=suite, task=task, axis=axis, level=level,
                          episode=episode, differs=";".join(differences(episode_state(ref), episode_state(alt))),
                          unseen=";".join(unseen), warning=" | ".join(str(w.message) for w in caught)))
 
     t0 = time.time()
-    for path, i in list_demos(demos_dir(preset, suite)):
-        demo = read_demo(path, i)
-        task, _ = resolve_task(suite, demo["task_name"] or Path(path).name.replace("_demo.hdf5", ""))
-        if task in tasks:
-            compare(demo_observations(demo)[settle_frames(demo["actions"])], task, "demo", "none", 0,
-                    f"{Path(path).stem}:{i}")
-    progress(f"[same-inputs] {setting}: {len(rows)} demos in {time.time() - t0:.0f} s")
+    depth_env = None
+    try:
+        for path, i in list_demos(demos_dir(preset, suite)):
+            demo = read_demo(path, i)
+            task, _ = resolve_task(suite, demo["task_name"] or Path(path).name.replace("_demo.hdf5", ""))
+            if task not in tasks:
+                continue
+            lead = settle_frames(demo["actions"])
+            if depth:  # the first kept frame's depth, replayed as the cache does (`dataset.render_depths`)
+                if depth_env is None or depth_env.task_id != task:
+                    from .sim.env import LiberoEnv
+
+                    if depth_env is not None:
+                        depth_env.close()
+                    depth_env = LiberoEnv(suite, task, ref_cfg, wrist=False, depth=True, mesh_grid_mm=0.0)
+                d, K = render_depths(depth_env, demo["states"][lead:lead + 1], demo["agentview_seg"][lead:lead + 1])
+                demo["agentview_depth"] = np.repeat(d, len(demo["actions"]), 0)  # only frame `lead` is read
+                demo["agentview_intrinsics"] = K
+            compare(demo_observations(demo)[lead], task, "demo", "none", 0, f"{Path(path).stem}:{i}")
+    finally:
+        if depth_env is not None:
+            depth_env.close()
+    progress(f"[same-inputs] {label}: {len(rows)} demos in {time.time() - t0:.0f} s")
     if evals:
         from .evaluate import _make_env, episode_seed, run_episode
 
@@ -114,14 +138,14 @@ def check(preset: str, switch: dict, suite: str = "libero_object", tasks=range(1
         probe = _FirstFrame()
         for t in tasks:
             for axis, level, n in CELLS:
-                env = _make_env(suite, t, base, axis, level, 0)
+                env = _make_env(suite, t, ref_cfg, axis, level, 0)
                 try:
                     for e in range(n):
                         probe.axis, probe.level, probe.init = axis, level, e
                         run_episode(env, probe, suite, t, e, episode_seed(0, suite, t, axis, level, e), 0)
                 finally:
                     env.close()
-            progress(f"[same-inputs] {setting}: task {t} evaluated ({time.time() - t0:.0f} s)")
+            progress(f"[same-inputs] {label}: task {t} evaluated ({time.time() - t0:.0f} s)")
     return pd.DataFrame(rows, columns=COLUMNS)
 
 
@@ -138,30 +162,36 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def relabel(src: Path | str, dst: Path | str, switch: dict, check_csv: Path | str) -> Path:
-    """Ship the privileged checkpoint `src` as the switch's checkpoint `dst` where no training demo differs.
+    """Ship checkpoint `src` (trained with some perception setting, the base) as the checkpoint of base + `switch`
+    where no training demo differs between the two (`check` with that base).
 
     The weights and the train log are copied unchanged (same sha256); meta.json gets the switch in its config and
-    'relabeled' = {from, switch, check, demos, why}. Refuses (ValueError) where the check CSV lacks the
-    switch's demo rows or any of them differs: then the switch changes the training inputs and must be trained.
+    'relabeled' = {from, switch, check, demos, why}. Refuses (ValueError) where the check CSV lacks the setting's
+    demo rows against that base or any of them differs: then the switch changes the training inputs and must be
+    trained.
     """
     from .checkpoint import META, read_meta, resolve
 
     src, dst = resolve(src), Path(dst)
-    df = pd.read_csv(check_csv, keep_default_na=False)
-    setting = _setting(switch)
-    demos = df[(df["setting"] == setting) & (df["where"] == "demo")]
-    if not len(demos):
-        raise ValueError(f"relabel: {check_csv} has no training-demo rows of {setting}; run `oawam same-inputs` first")
-    changed = demos[demos["differs"].astype(str) != ""]
-    if len(changed):
-        raise ValueError(f"relabel: {len(changed)} of {len(demos)} training demos read other inputs under {setting} "
-                         f"(first: {changed['episode'].iloc[0]}): train the switch, do not relabel")
     meta = read_meta(src)
     cfg = meta.get("config")
     if not isinstance(cfg, dict):
         raise ValueError(f"relabel: {src} records no config in meta.json")
-    if nonprivileged(cfg):
-        raise ValueError(f"relabel: {src} was not trained with the privileged inputs")
+    base = nonprivileged(cfg)
+    if set(switch) & set(base):
+        raise ValueError(f"relabel: {src} was already trained with {setting(base)}; the switch {switch} must add "
+                         "fields it does not set")
+    label, against = setting({**base, **switch}), setting(base)
+    df = pd.read_csv(check_csv, keep_default_na=False)
+    demos = df[(df["setting"] == label) & (df["against"] == against) & (df["where"] == "demo")]
+    if not len(demos):
+        raise ValueError(f"relabel: {check_csv} has no training-demo rows of {label} against {against}; run "
+                         "`oawam same-inputs` first")
+    changed = demos[demos["differs"].astype(str) != ""]
+    if len(changed):
+        raise ValueError(f"relabel: {len(changed)} of {len(demos)} training demos read other inputs under {label} "
+                         f"than under {against} (first: {changed['episode'].iloc[0]}): train the switch, do not "
+                         "relabel")
     if dst.exists():
         raise FileExistsError(f"relabel: {dst} exists; remove it first")
     tmp = dst.with_name(dst.name + ".tmp")
@@ -169,9 +199,9 @@ def relabel(src: Path | str, dst: Path | str, switch: dict, check_csv: Path | st
     shutil.copytree(src, tmp)
     cfg.update(switch)
     meta["relabeled"] = {"from": str(src), "switch": switch, "check": str(check_csv), "demos": int(len(demos)),
-                         "why": f"every one of the {len(demos)} training demos reads the same inputs under {setting} "
-                                "as under the privileged setting, so its training is the privileged training; the "
-                                "switch acts at evaluation"}
+                         "why": f"every one of the {len(demos)} training demos reads the same inputs under {label} "
+                                f"as under {against}, so its training is the training of {src.name}; the switch "
+                                "acts at evaluation"}
     (tmp / META).write_text(json.dumps(meta, indent=1))
     tmp.rename(dst)
     return dst

@@ -689,17 +689,20 @@ def _switch_coverage(results: Path, cells: dict) -> list[str]:
            "the privileged chain's weights relabeled (meta.json `relabeled`) and only the evaluation runs with the "
            "switch.", "", markdown_table(summary(inputs)), ""]
     for (v, inp), c in cells.items():
-        if v == "holistic" or inp == _PRIVILEGED or (v, _PRIVILEGED) not in cells:
+        if v == "holistic" or inp == _PRIVILEGED:
             continue
         own = inputs[inputs["setting"] == inp]
-        if not len(own):
+        against = str(own["against"].iloc[0]) if len(own) and "against" in own else "privileged"
+        against = _PRIVILEGED if against == "privileged" else against
+        if not len(own) or (v, against) not in cells:
             continue
-        ref = pd.concat([cells[(v, _PRIVILEGED)][k] for k in ("in distribution", "camera 1,3,5")])
+        ref = pd.concat([cells[(v, against)][k] for k in ("in distribution", "camera 1,3,5")])
         got = pd.concat([c[k] for k in ("in distribution", "camera 1,3,5")])
         m = matches(got, ref, own)
         miss = "" if not m["differ"] else f" (differ: {m['differ'][:5]})"
-        out += [f"- {v}, {inp}: of its {m['of']} episodes whose first frame reads the privileged inputs, {m['same']} "
-                f"give the privileged row's success and steps exactly{miss}.", ""]
+        name = "privileged" if against == _PRIVILEGED else against
+        out += [f"- {v}, {inp}: of its {m['of']} episodes whose first frame reads the inputs of {name}, {m['same']} "
+                f"give the {name} row's success and steps exactly{miss}.", ""]
     return out
 
 

@@ -368,9 +368,9 @@ def _inputs_csv(tmp_path, differs):
 
     from oawam_lite.same_inputs import COLUMNS
 
-    rows = [dict(setting="slot_source=visible", where="demo", suite="libero_object", task=0, axis="none", level=0,
+    rows = [dict(setting="slot_source=visible", against="privileged", where="demo", suite="libero_object", task=0, axis="none", level=0,
                  episode=f"t0:{i}", differs=d, unseen="", warning="") for i, d in enumerate(differs)]
-    rows.append(dict(setting="slot_source=visible", where="eval", suite="libero_object", task=0, axis="camera", level=3,
+    rows.append(dict(setting="slot_source=visible", against="privileged", where="eval", suite="libero_object", task=0, axis="camera", level=3,
                      episode=0, differs="slot_names", unseen="butter_1", warning=""))
     path = tmp_path / "inputs.csv"
     pd.DataFrame(rows, columns=COLUMNS).to_csv(path, index=False)
@@ -387,7 +387,8 @@ def test_relabel_ships_privileged_weights_only_where_no_training_demo_differs(tm
     meta = {"preset": "debug", "variant": "V0", "stage": 2, "step": 1, "config": dataclasses.asdict(cfg)}
     src = ckpt.save(tmp_path / "priv", OAWAM(cfg).state_dict(), meta)
     switch = {"slot_source": "visible"}
-    with pytest.raises(ValueError, match="1 of 2 training demos read other inputs"):
+    with pytest.raises(ValueError, match="1 of 2 training demos read other inputs under slot_source=visible than "
+                                         "under privileged"):
         relabel(src, tmp_path / "bad", switch, _inputs_csv(tmp_path, ["", "slot_names"]))
     assert not (tmp_path / "bad").exists()
     dst = relabel(src, tmp_path / "vis", switch, _inputs_csv(tmp_path, ["", ""]))
@@ -401,7 +402,7 @@ def test_relabel_ships_privileged_weights_only_where_no_training_demo_differs(tm
     assert loaded.cfg.slot_source == "visible"  # the evaluation perceives with the switch
     with pytest.raises(FileExistsError):
         relabel(src, dst, switch, _inputs_csv(tmp_path, ["", ""]))
-    with pytest.raises(ValueError, match="not trained with the privileged inputs"):
+    with pytest.raises(ValueError, match="already trained with slot_source=visible"):
         relabel(dst, tmp_path / "again", switch, _inputs_csv(tmp_path, ["", ""]))
 
 

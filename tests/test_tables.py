@@ -561,9 +561,9 @@ def test_attribution_counts_the_episodes_a_switch_changes(tmp_path):
     append_rows(res / "eval_V0.csv", _cam_rows(v0, "V0", 40, 50), COLS)
     append_rows(res / NONPRIV_FOLDER / "eval_V0_vis.csv", _cam_rows(v0v, "V0", 38, 50), COLS)
     # the check: episode 38's first frame reads other inputs under the switch, the other 49 the same
-    rows = [dict(setting="slot_source=visible", where="demo", suite="libero_object", task=0, axis="none", level=0,
+    rows = [dict(setting="slot_source=visible", against="privileged", where="demo", suite="libero_object", task=0, axis="none", level=0,
                  episode="d0", differs="", unseen="", warning="")]
-    rows += [dict(setting="slot_source=visible", where="eval", suite="libero_object", task=e % 3, axis="camera",
+    rows += [dict(setting="slot_source=visible", against="privileged", where="eval", suite="libero_object", task=e % 3, axis="camera",
                   level=1, episode=e, differs="slot_names" if e == 38 else "", unseen="milk_1" if e == 38 else "",
                   warning="") for e in range(50)]
     pd.DataFrame(rows, columns=COLUMNS).to_csv(res / NONPRIV_FOLDER / "inputs.csv", index=False)
@@ -574,7 +574,7 @@ def test_attribution_counts_the_episodes_a_switch_changes(tmp_path):
     assert "## Which episodes a switch changes" in text
     assert "| slot_source=visible | camera 1 | 50 | 1 | 1 |" in text and "| training demos | 1 | 0 | 0 |" in text
     # init 38 is left out (its inputs changed); init 39 succeeded with the privileged inputs only: 48 of 49 match
-    assert ("V0, slot_source=visible: of its 49 episodes whose first frame reads the privileged inputs, 48 give the "
+    assert ("V0, slot_source=visible: of its 49 episodes whose first frame reads the inputs of privileged, 48 give the "
             "privileged row's success and steps exactly") in text
     assert "'init_state': 39" in text
 

@@ -3,11 +3,13 @@
 # variants with the privileged defaults, on the regen family's demos, for the attribution table
 # (`tables.table_attribution`: V0 - V2 at fixed inputs, privileged - non-privileged at a fixed variant).
 #
-#   bash scripts/nonpriv.sh [pose_source=camera]      (any one config field of config.PRIVILEGED_INPUTS)
+#   bash scripts/nonpriv.sh [pose_source=camera]      (any field of config.PRIVILEGED_INPUTS, or several joined by
+#                                                      commas: pose_source=camera,slot_source=visible,roles_from=instruction)
 #
 # A switch that acts only at reset (slot_source, roles_from) is first checked on every training demo and every
-# episode below (`oawam same-inputs`, ~5 min on one core): where no training demo reads other inputs, V0 and V2
-# are the privileged chain's weights relabeled (`same_inputs.relabel`) and only the evaluation runs with the switch.
+# episode below (`oawam same-inputs`, ~5 min on one core; against the camera-frame pose where pose_source=camera
+# is one of the fields): where no training demo reads other inputs, V0 and V2 are the weights of the chain without
+# those fields, relabeled (`same_inputs.relabel`), and only the evaluation runs with them.
 # Every step is resumable and skips what is done: the setting's own perception cache (data/cache/lite__<field>-
 # <value>), the chains under torchrun on both cores (data/checkpoints/nonpriv_<field>-<value>, V0's Stage 0
 # shared with V2 as in the shipped plan), then the cells: in distribution (10 tasks x init 0-9) and the camera
@@ -21,12 +23,21 @@
 # failing camera episode.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-SET=${1:-pose_source=camera}
-TAG=${SET/=/-}
+SET=${1:-pose_source=camera}  # one field, or several joined by commas (pose_source=camera,slot_source=visible)
 P=lite
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl} OAWAM_NO_TQDM=${OAWAM_NO_TQDM:-1}
 OAWAM=.venv/bin/oawam
+PY=.venv/bin/python
 DATA=${OAWAM_DATA:-data}
+IFS=, read -r -a PARTS <<< "$SET"
+SETS=() BASES=() SWITCH=() SWITCH_SETS=() BASE_TAG=""  # every field; the trained base (pose_source); the rest
+for p in "${PARTS[@]}"; do
+  SETS+=(--set "$p")
+  if [[ $p == pose_source=* ]]; then BASES+=(--base "$p"); BASE_TAG=$p; else SWITCH+=("$p"); SWITCH_SETS+=(--set "$p"); fi
+done
+# the tag of the cache and checkpoint folders (fields in config.PRIVILEGED_INPUTS order, as dataset.default_cache)
+TAG=$($PY -c "import sys; from oawam_lite.config import PRIVILEGED_INPUTS as P
+d = dict(a.split('=', 1) for a in sys.argv[1:]); print('__'.join(f'{k}-{d[k]}' for k in P if k in d))" "${PARTS[@]}")
 ROOT=$DATA/checkpoints/nonpriv_$TAG
 RES=$DATA/results/regen
 TASKS=0,1,2,3,4,5,6,7,8,9
@@ -35,29 +46,42 @@ last() { ls -d "$1"/lite_"$2"_stage2_x5 2>/dev/null || true; }  # the fifth Stag
 
 INPUTS=$RES/nonpriv/inputs.csv  # which demos and episodes a switch acting at reset changes (oawam_lite.same_inputs)
 SAME=0
-if [[ $SET != pose_source=* ]]; then
-  have() { .venv/bin/python -c "import sys, pandas as pd; d = pd.read_csv('$INPUTS', keep_default_na=False)
-sys.exit(0 if ((d['setting'] == '$SET') & (d['where'] == 'eval')).any() else 1)" 2>/dev/null; }
-  have || OMP_NUM_THREADS=1 $OAWAM same-inputs --preset $P --set "$SET" --out "$INPUTS"
-  SAME=$(.venv/bin/python -c "import pandas as pd; d = pd.read_csv('$INPUTS', keep_default_na=False)
-d = d[(d['setting'] == '$SET') & (d['where'] == 'demo')]; print(int(len(d) > 0 and (d['differs'] == '').all()))")
+if (( ${#SWITCH[@]} )); then
+  LABELS=$($PY -c "import sys; from oawam_lite.same_inputs import setting
+b = dict(a.split('=', 1) for a in sys.argv[1].split(',') if a); s = dict(a.split('=', 1) for a in sys.argv[2:])
+print(setting({**b, **s})); print(setting(b))" "$BASE_TAG" "${SWITCH[@]}")
+  LABEL=$(sed -n 1p <<< "$LABELS") AGAINST=$(sed -n 2p <<< "$LABELS")
+  rows() { $PY -c "import sys, pandas as pd; d = pd.read_csv('$INPUTS', keep_default_na=False)
+d = d[(d['setting'] == '$LABEL') & (d['against'] == '$AGAINST')]; print(len(d[d['where'] == sys.argv[1]]),
+int((d.loc[d['where'] == 'demo', 'differs'] != '').sum()))" "$1" 2>/dev/null || echo "0 0"; }
+  read -r n_eval _ <<< "$(rows eval)"
+  (( n_eval > 0 )) || OMP_NUM_THREADS=1 $OAWAM same-inputs --preset $P "${BASES[@]}" "${SWITCH_SETS[@]}" \
+    --out "$INPUTS"
+  read -r n_demo n_diff <<< "$(rows demo)"
+  (( n_demo > 0 && n_diff == 0 )) && SAME=1
 fi
-if [[ $SAME == 1 ]]; then  # every training demo reads the privileged inputs: the privileged chain is this training
+if [[ $SAME == 1 ]]; then  # every training demo reads the base's inputs: the base's chain is this training
+  FROM=$DATA/checkpoints/regen
+  [[ -n $BASE_TAG ]] && FROM=$DATA/checkpoints/nonpriv_${BASE_TAG/=/-}
   for v in V0 V2; do
-    [[ -d $ROOT/lite_${v}_stage2_x5 ]] || .venv/bin/python -c "from oawam_lite.same_inputs import relabel
-relabel('$DATA/checkpoints/regen/lite_${v}_stage2_x5', '$ROOT/lite_${v}_stage2_x5', {'${SET%%=*}': '${SET#*=}'}, '$INPUTS')"
+    [[ -d $ROOT/lite_${v}_stage2_x5 ]] || $PY -c "import sys; from oawam_lite.same_inputs import relabel
+relabel(sys.argv[1], sys.argv[2], dict(a.split('=', 1) for a in sys.argv[4:]), sys.argv[3])" \
+      "$FROM/lite_${v}_stage2_x5" "$ROOT/lite_${v}_stage2_x5" "$INPUTS" "${SWITCH[@]}"
   done
-  echo "[nonpriv] $SET changes no training demo ($INPUTS): V0 and V2 keep the privileged weights, relabeled"
+  echo "[nonpriv] $LABEL changes no training demo against $AGAINST ($INPUTS): V0 and V2 keep the weights of $FROM, relabeled"
 else
-  [[ -f $DATA/cache/${P}__$TAG/index.json ]] || OMP_NUM_THREADS=2 $OAWAM cache --preset $P --set "$SET"
+  [[ -f $DATA/cache/${P}__$TAG/index.json ]] || OMP_NUM_THREADS=2 $OAWAM cache --preset $P "${SETS[@]}"
   OMP_NUM_THREADS=1 .venv/bin/torchrun --nproc_per_node 2 -m oawam_lite.cli train-all --preset $P --variants V0,V2 \
-    --set "$SET" --root "$ROOT"
+    "${SETS[@]}" --root "$ROOT"
 fi
 export OMP_NUM_THREADS=1
-for v in V0 V2; do
+for v in V0 V2; do  # the camera axis first: where a switch acting at reset changes episodes at all (inputs.csv)
   ck=$(last "$ROOT" $v)
-  $OAWAM eval --checkpoint "$ck" --episodes 10 --tasks $TASKS --workers $WORKERS --out "$RES/nonpriv/eval_${v}_${TAG}_libero_object.csv"
   $OAWAM eval --checkpoint "$ck" --axis camera --levels 1,3,5 --episodes 5 --tasks $TASKS --workers $WORKERS \
+    --out "$RES/nonpriv/eval_${v}_${TAG}_libero_object.csv"
+done
+for v in V0 V2; do
+  $OAWAM eval --checkpoint "$(last "$ROOT" $v)" --episodes 10 --tasks $TASKS --workers $WORKERS \
     --out "$RES/nonpriv/eval_${v}_${TAG}_libero_object.csv"
 done
 for v in V0 V2 holistic; do  # the privileged cells of the same table, from the same sampler as the chains above

@@ -16,8 +16,8 @@ fields that differ ('' where none), the objects unseen in the first frame, the s
 Where no training demonstration differs, training with the switch reads the same cache to the bit as the
 privileged training: `relabel` then ships the privileged weights under the switch's config (meta.json records
 where they come from and why) instead of a second training of ~2 h per variant. The evaluation still runs with
-the switch on; episodes whose first frame the check finds unchanged must then give the privileged rows exactly
-(episodes are deterministic per seed), which `matches` counts.
+the switch on; episodes whose first frame the check finds unchanged must then give the privileged rows' success
+(episodes are deterministic per seed on one host), which `matches` counts.
 """
 
 from __future__ import annotations
@@ -209,13 +209,15 @@ def relabel(src: Path | str, dst: Path | str, switch: dict, check_csv: Path | st
 
 def matches(rows: pd.DataFrame, ref: pd.DataFrame, inputs: pd.DataFrame) -> dict:
     """Of the episodes in `rows` (a switch's rollout rows) whose first frame `inputs` (the check) finds unchanged,
-    how many give the privileged `ref` rows' success and steps exactly. {'same': k, 'of': n, 'differ': [...]}"""
+    how many give the `ref` rows' success ('same') and also their steps ('exact'), of 'of'; 'differ' lists the
+    episodes whose success differs. (A re-run of the same checkpoint on another host can move an episode's end by
+    a step or two through floating-point differences, so exact steps are reported apart from success.)"""
     key = ["task", "axis", "level", "init_state"]
     ev = inputs[inputs["where"] == "eval"].rename(columns={"episode": "init_state"})
     ev = ev.assign(init_state=ev["init_state"].astype(int), same_inputs=ev["differs"].fillna("").astype(str) == "")
     a = rows.merge(ref, on=key, suffixes=("", "_ref")).merge(ev[key + ["same_inputs"]], on=key)
     a = a[a["same_inputs"]]
-    same = (a["success"].astype(str).str.lower() == a["success_ref"].astype(str).str.lower()) & \
-           (a["steps"] == a["steps_ref"])
-    return {"same": int(same.sum()), "of": int(len(a)),
+    same = a["success"].astype(str).str.lower() == a["success_ref"].astype(str).str.lower()
+    exact = same & (a["steps"] == a["steps_ref"])
+    return {"same": int(same.sum()), "exact": int(exact.sum()), "of": int(len(a)),
             "differ": a.loc[~same, key].to_dict("records")}

@@ -669,7 +669,7 @@ def _gain(a: pd.DataFrame, b: pd.DataFrame) -> str:
 def _switch_coverage(results: Path, cells: dict) -> list[str]:
     """The attribution table's section on the switches that act at reset (`same_inputs`): per setting, how many
     training demos and attribution episodes read other inputs than the privileged ones, whose checkpoints are the
-    privileged weights relabeled, and how many unchanged episodes gave the privileged row exactly."""
+    privileged weights relabeled, and how many unchanged episodes gave the privileged row's success (and steps)."""
     from .same_inputs import matches, summary
 
     path = results / NONPRIV_FOLDER / "inputs.csv"
@@ -702,7 +702,7 @@ def _switch_coverage(results: Path, cells: dict) -> list[str]:
         miss = "" if not m["differ"] else f" (differ: {m['differ'][:5]})"
         name = "privileged" if against == _PRIVILEGED else against
         out += [f"- {v}, {inp}: of its {m['of']} episodes whose first frame reads the inputs of {name}, {m['same']} "
-                f"give the {name} row's success and steps exactly{miss}.", ""]
+                f"give the {name} row's success ({m['exact']} also its steps){miss}.", ""]
     return out
 
 

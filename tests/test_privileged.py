@@ -418,6 +418,8 @@ def test_matches_counts_only_unchanged_episodes(tmp_path):
                                                                                steps=280)])
     got = pd.DataFrame([dict(key, init_state=0, success=False, steps=280), dict(key, init_state=1, success=False,
                                                                                 steps=280)])
-    assert matches(got, ref, inputs) == {"same": 1, "of": 1, "differ": []}  # init 0's first frame changed
-    got.loc[1, "steps"] = 279
+    assert matches(got, ref, inputs) == {"same": 1, "exact": 1, "of": 1, "differ": []}  # init 0's inputs changed
+    got.loc[1, "steps"] = 279  # a step later: the same success, not the same steps
+    assert matches(got, ref, inputs) == {"same": 1, "exact": 0, "of": 1, "differ": []}
+    got.loc[1, "success"] = True
     assert matches(got, ref, inputs)["differ"] == [dict(key, init_state=1)]

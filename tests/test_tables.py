@@ -575,7 +575,7 @@ def test_attribution_counts_the_episodes_a_switch_changes(tmp_path):
     assert "| slot_source=visible | camera 1 | 50 | 1 | 1 |" in text and "| training demos | 1 | 0 | 0 |" in text
     # init 38 is left out (its inputs changed); init 39 succeeded with the privileged inputs only: 48 of 49 match
     assert ("V0, slot_source=visible: of its 49 episodes whose first frame reads the inputs of privileged, 48 give the "
-            "privileged row's success and steps exactly") in text
+            "privileged row's success (48 also its steps)") in text
     assert "'init_state': 39" in text
 
 

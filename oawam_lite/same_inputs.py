@@ -1,22 +1,24 @@
-"""Which episodes a perception switch changes (issue 13's `slot_source`, `roles_from`, `pose_source`).
+"""Which episodes a perception switch changes (issue 13's `slot_source` and `roles_from`).
 
-A switch of config.PRIVILEGED_INPUTS acts through `EpisodePerception.reset` alone where it does not touch the
-per-frame pose: after reset, every frame's slots follow from the observation and the episode state that reset
-fixed (slot order, phrases and labels, named flags, roles, the distractor mask, the surface height, addr_in).
-`check` compares that state under the privileged config and under the switch on
+These two switches of config.PRIVILEGED_INPUTS act through `EpisodePerception.reset` alone (`pose_source`
+changes every frame's pose; it is trained, and can only be the base here): after reset, every frame's slots
+follow from the observation and the episode state that reset fixed (slot order, phrases and labels, named flags,
+roles, the distractor mask, the surface height, addr_in). `check` compares that state under a base setting (the
+privileged inputs, or the camera-frame pose) and under the base plus the switch on
 
 - every training demonstration of the preset (its first frame after the settle no-ops, as the cache starts), and
 - every episode of the attribution table's cells (`scripts/nonpriv.sh`): in distribution, tasks x init states
   0..9, and the camera axis at levels 1, 3, 5, tasks x init states 0..4, each from the episode's own settled
   first observation (`evaluate.run_episode`, run seed 0, with no policy step).
 
-One row per episode: where ("demo" / "eval"), task, axis, level, episode (the demo's key or the init state), the
-fields that differ ('' where none), the objects unseen in the first frame, the switch's warnings.
+One row per episode: the setting and the base it is compared against, where ("demo" / "eval"), task, axis,
+level, episode (the demo's key or the init state), the fields that differ ('' where none), the objects unseen in
+the first frame, the switch's warnings.
 
 Where no training demonstration differs, training with the switch reads the same cache to the bit as the
-privileged training: `relabel` then ships the privileged weights under the switch's config (meta.json records
-where they come from and why) instead of a second training of ~2 h per variant. The evaluation still runs with
-the switch on; episodes whose first frame the check finds unchanged must then give the privileged rows' success
+base's training: `relabel` then ships the base's weights under the switch's config (meta.json records where
+they come from and why) instead of a second training of ~2 h per variant. The evaluation still runs with the
+switch on; episodes whose first frame the check finds unchanged must then give the base's rows' success
 (episodes are deterministic per seed on one host), which `matches` counts.
 """
 
@@ -150,13 +152,14 @@ def check(preset: str, switch: dict, suite: str = "libero_object", tasks=range(1
 
 
 def summary(df: pd.DataFrame) -> pd.DataFrame:
-    """Per setting and group (training demos; in distribution; camera level k): episodes, how many differ, how
-    many have an object unseen in their first frame."""
+    """Per setting, base and group (training demos; in distribution; camera level k): episodes, how many differ,
+    how many have an object unseen in their first frame."""
     d = df.fillna("")
     group = np.where(d["where"] == "demo", "training demos",
                      np.where(d["axis"] == "none", "in distribution", "camera " + d["level"].astype(str)))
     d = d.assign(group=group, differ=d["differs"].astype(str) != "", hidden=d["unseen"].astype(str) != "")
-    out = d.groupby(["setting", "group"], sort=False).agg(episodes=("differ", "size"), differ=("differ", "sum"),
+    keys = ["setting", "against", "group"] if "against" in d else ["setting", "group"]
+    out = d.groupby(keys, sort=False).agg(episodes=("differ", "size"), differ=("differ", "sum"),
                                                          unseen=("hidden", "sum")).reset_index()
     return out
 

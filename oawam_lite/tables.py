@@ -668,8 +668,8 @@ def _gain(a: pd.DataFrame, b: pd.DataFrame) -> str:
 
 def _switch_coverage(results: Path, cells: dict) -> list[str]:
     """The attribution table's section on the switches that act at reset (`same_inputs`): per setting, how many
-    training demos and attribution episodes read other inputs than the privileged ones, whose checkpoints are the
-    privileged weights relabeled, and how many unchanged episodes gave the privileged row's success (and steps)."""
+    training demos and attribution episodes read other inputs than without the switch, and, for each variant with
+    rows, how many unchanged episodes gave the row of the setting without it the same success (and steps)."""
     from .same_inputs import matches, summary
 
     path = results / NONPRIV_FOLDER / "inputs.csv"
@@ -683,11 +683,12 @@ def _switch_coverage(results: Path, cells: dict) -> list[str]:
         return []
     out = ["## Which episodes a switch changes", "",
            "A switch that acts only when an episode starts (`slot_source`, `roles_from`) is checked on every training "
-           "demo and every episode above (`oawam same-inputs`, `oawam_lite/same_inputs.py`): the fields of the "
-           "episode state that differ from the privileged one, and the objects unseen in the first frame. Where no "
-           "training demo differs, training with the switch reads the same cache to the bit, so its V0 and V2 are "
-           "the privileged chain's weights relabeled (meta.json `relabeled`) and only the evaluation runs with the "
-           "switch.", "", markdown_table(summary(inputs)), ""]
+           "demo and every episode above (`oawam same-inputs`, `oawam_lite/same_inputs.py`) against the setting "
+           "without it (`against`: the privileged inputs, or the camera-frame pose): the episodes whose episode "
+           "state differs, and those with an object unseen in the first frame. Where no training demo differs, "
+           "training with the switch reads the same cache to the bit, so its V0 and V2 are the weights of the "
+           "chain without it, relabeled (meta.json `relabeled`), and only the evaluation runs with the switch.", "",
+           markdown_table(summary(inputs)), ""]
     for (v, inp), c in cells.items():
         if v == "holistic" or inp == _PRIVILEGED:
             continue

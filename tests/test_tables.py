@@ -572,7 +572,7 @@ def test_attribution_counts_the_episodes_a_switch_changes(tmp_path):
     assert len(ro_np) == 50  # the check's CSV is not read as rollout rows
     text = table_attribution(ro, ro_np, res)
     assert "## Which episodes a switch changes" in text
-    assert "| slot_source=visible | camera 1 | 50 | 1 | 1 |" in text and "| training demos | 1 | 0 | 0 |" in text
+    assert "| slot_source=visible | privileged | camera 1 | 50 | 1 | 1 |" in text and "| training demos | 1 | 0 | 0 |" in text
     # init 38 is left out (its inputs changed); init 39 succeeded with the privileged inputs only: 48 of 49 match
     assert ("V0, slot_source=visible: of its 49 episodes whose first frame reads the inputs of privileged, 48 give the "
             "privileged row's success (48 also its steps)") in text

@@ -335,6 +335,8 @@ def test_expert_table_resumes_whole_task_kinds_and_renders_the_doc_block(tmp_pat
     md = E.success_markdown(df2)
     row5 = next(line for line in md.splitlines() if "| 5 |" in line)
     assert "| 3/3 (100%) | 2/3 (67%) |" in row5 and "**not solved**" in row5 and "could not lift plate_1 x1" in row5
+    assert md.rstrip().endswith(f"Solved (>= 90% on both kinds): {md.count('| solved |')} of the "
+                                f"{md.count('| libero_goal |')} tasks in the table.")
     doc = tmp_path / "doc.md"
     doc.write_text("intro\n")
     with pytest.raises(ValueError, match="no expert-table block"):

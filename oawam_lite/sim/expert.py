@@ -1725,13 +1725,19 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
 def success_markdown(df, solved_at: float = 0.9) -> str:
     """The expert table of docs/simulator.md from `success_table`'s rows: per task the successes on sampled and on
     fixed initial states (k/n, %), mean steps, whether both reach `solved_at`, and the failure reasons seen (the
-    phase names only, counted)."""
+    phase names only, counted), in the order of config.SUITES and task ids; a last line counts the tasks solved."""
     import pandas as pd
+
+    from ..config import SUITES
 
     df = df.copy()
     df["kind"] = _init_kind(df)
+    rank = {s: i for i, s in enumerate(SUITES)}
+    df = df.assign(_rank=df["suite"].map(lambda s: rank.get(s, len(rank)))).sort_values(["_rank", "task_id"],
+                                                                                         kind="stable")
     lines = ["| suite | id | task | sampled | fixed | mean steps | status | failure reasons |",
              "|---|---|---|---|---|---|---|---|"]
+    n_ok = n_all = 0
     for (suite, tid), g in df.groupby(["suite", "task_id"], sort=False):
         cells, ok = {}, True
         for kind in ("sampled", "fixed"):
@@ -1744,8 +1750,10 @@ def success_markdown(df, solved_at: float = 0.9) -> str:
         reasons = pd.Series([str(r).split(",")[0].split(" (")[0] for r in g.loc[g["success"] == 0, "reason"]])
         why = "; ".join(f"{k} x{v}" for k, v in reasons.value_counts().items()) if len(reasons) else ""
         status = "solved" if ok else "**not solved**"
+        n_ok, n_all = n_ok + ok, n_all + 1
         lines.append(f"| {suite} | {int(tid)} | {str(g['task'].iloc[0]).replace('_', ' ')} | {cells['sampled']} | "
                      f"{cells['fixed']} | {g['steps'].mean():.0f} | {status} | {why} |")
+    lines += ["", f"Solved (>= {solved_at:.0%} on both kinds): {n_ok} of the {n_all} tasks in the table."]
     return "\n".join(lines) + "\n"
 
 

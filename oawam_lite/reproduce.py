@@ -190,15 +190,26 @@ def reproduce(results: Path | str, n: int = 20, seed: int = 0, out_csv: Path | s
             append_rows(out_csv, [res], REPRO_COLUMNS)
     df = pd.DataFrame(out, columns=list(REPRO_COLUMNS))
     k = int((df["status"] == "match").sum())
+    k_success, n_rerun = same_success(df)
     print(f"[reproduce] {k} of {len(df)} re-run shipped episodes match their rows exactly "
-          f"(success, steps, target attention); {int((df['status'] == 'refused').sum())} refused, "
-          f"{int((df['status'] == 'error').sum())} could not be re-run")
+          f"(success, steps, target attention); {k_success} of the {n_rerun} re-run give the same success; "
+          f"{int((df['status'] == 'refused').sum())} refused, {int((df['status'] == 'error').sum())} could not be "
+          "re-run")
     for _, r in df[df["status"] != "match"].iterrows():
         print(f"[reproduce]   {r['status']}: {r['source_file']} line {r['line']} ({r['variant']} task {r['task']} "
               f"{r['axis']}/{r['level']} seed {r['seed']} episode {r['episode']}): {r['why']}"
               + (f"; shipped success={r['success']} steps={r['steps']}, re-run success={r['rerun_success']} "
                  f"steps={r['rerun_steps']}" if r["status"] == "mismatch" else ""))
     return df
+
+
+def same_success(df: pd.DataFrame) -> tuple[int, int]:
+    """(re-run episodes whose success is the shipped row's, re-run episodes). Exact agreement of steps and target
+    attention needs the host that ran the rows: on another one a closed-loop episode can end a step earlier or
+    later (docs/evaluation.md, "The other two switches"), so the success count is given beside the exact one."""
+    ran = df[df["status"].isin(("match", "mismatch"))]
+    same = [_as(a, "success") == _as(b, "success") for a, b in zip(ran["success"], ran["rerun_success"], strict=True)]
+    return int(sum(same)), len(ran)
 
 
 def _as(v, key: str):
@@ -210,9 +221,12 @@ def _as(v, key: str):
 def markdown(df: pd.DataFrame) -> str:
     """The comparison as a markdown section for the report."""
     k = int((df["status"] == "match").sum())
+    k_success, n_rerun = same_success(df)
     lines = ["# Reproduction check", "",
              f"{k} of {len(df)} shipped episodes, re-run just now from the shipped checkpoints, match their shipped rows "
-             "exactly (success, steps, target attention). The rows re-run (file and line of each):", "",
+             f"exactly (success, steps, target attention); {k_success} of the {n_rerun} re-run give the same success "
+             "(on a host other than the one that ran the rows, an episode can end a step earlier or later). The rows "
+             "re-run (file and line of each):", "",
              "| file | line | variant | task | axis | level | episode | shipped success / steps | re-run | status |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for _, r in df.iterrows():

@@ -208,6 +208,8 @@ def test_reproduction_check_matches_reruns_and_names_mismatches_and_refusals(deb
     assert df.loc[3, "status"] == "refused" and "0" * 64 in df.loc[3, "why"]
     assert "eval_V0.csv line 2" in out and "eval_V0.csv line 3" in out
     assert "0 of 2" in markdown(df.reset_index())
+    # a step off is not exact, but the success is the shipped one: counted apart (the refused row is not re-run)
+    assert "1 of the 1 re-run give the same success" in out and "1 of the 1 re-run" in markdown(df.reset_index())
     # a row whose episode cannot be re-run (here: a task the suite does not have) is reported as such, the other rows
     # still run, and the comparison file keeps every row checked
     task_col = text[0].split(",").index("task")

@@ -64,11 +64,11 @@ def _cmd_same_inputs(a: argparse.Namespace) -> None:
     out = Path(a.out)
     if out.exists():  # a rerun of the same comparison replaces its rows, the other comparisons' rows are kept
         old = pd.read_csv(out, keep_default_na=False)
-        same = (old["setting"] == df["setting"].iloc[0]) & (old["against"] == df["against"].iloc[0]) if len(df) else False
-        keep = old[~same] if len(df) else old
+        if len(df):
+            old = old[(old["setting"] != df["setting"].iloc[0]) | (old["against"] != df["against"].iloc[0])]
         out.unlink()
-        if len(keep):
-            append_rows(out, keep.to_dict("records"), COLUMNS)
+        if len(old):
+            append_rows(out, old.to_dict("records"), COLUMNS)
     append_rows(out, df.to_dict("records"), COLUMNS)
     print(summary(df).to_string(index=False))
     print(f"[same-inputs] {len(df)} rows -> {out}")

@@ -60,8 +60,7 @@ def differences(a: dict, b: dict) -> list[str]:
 def setting(inputs: dict) -> str:
     """The label of a perception setting, as the attribution table names it ('pose_source=camera, slot_source=
     visible'; fields in config.PRIVILEGED_INPUTS order); 'privileged' for the defaults."""
-    diff = nonprivileged(inputs)
-    return ", ".join(f"{k}={diff[k]}" for k in PRIVILEGED_INPUTS if k in diff) or "privileged"
+    return ", ".join(f"{k}={v}" for k, v in nonprivileged(inputs).items()) or "privileged"  # PRIVILEGED_INPUTS order
 
 
 def check(preset: str, switch: dict, suite: str = "libero_object", tasks=range(10), evals: bool = True,
@@ -158,10 +157,8 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
     group = np.where(d["where"] == "demo", "training demos",
                      np.where(d["axis"] == "none", "in distribution", "camera " + d["level"].astype(str)))
     d = d.assign(group=group, differ=d["differs"].astype(str) != "", hidden=d["unseen"].astype(str) != "")
-    keys = ["setting", "against", "group"] if "against" in d else ["setting", "group"]
-    out = d.groupby(keys, sort=False).agg(episodes=("differ", "size"), differ=("differ", "sum"),
-                                                         unseen=("hidden", "sum")).reset_index()
-    return out
+    return d.groupby(["setting", "against", "group"], sort=False).agg(
+        episodes=("differ", "size"), differ=("differ", "sum"), unseen=("hidden", "sum")).reset_index()
 
 
 def relabel(src: Path | str, dst: Path | str, switch: dict, check_csv: Path | str) -> Path:

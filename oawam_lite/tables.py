@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .config import OSC_POS_SCALE, nonprivileged
+from .config import OSC_POS_SCALE
 from .paper import markdown_table, paper_table
 from .paths import REPO
 
@@ -648,8 +648,10 @@ def perception_setting(checkpoint: str | Path) -> str:
     meta = next((c / "meta.json" for c in (ck, REPO / ck) if (c / "meta.json").is_file()), None)
     if meta is None:
         return f"unknown (no meta.json of `{checkpoint}` here)"
-    diff = nonprivileged(json.loads(meta.read_text()).get("config") or {})
-    return ", ".join(f"{k}={v}" for k, v in diff.items()) if diff else _PRIVILEGED
+    from .same_inputs import setting
+
+    label = setting(json.loads(meta.read_text()).get("config") or {})
+    return _PRIVILEGED if label == "privileged" else label
 
 
 def _gain(a: pd.DataFrame, b: pd.DataFrame) -> str:
@@ -693,7 +695,7 @@ def _switch_coverage(results: Path, cells: dict) -> list[str]:
         if v == "holistic" or inp == _PRIVILEGED:
             continue
         own = inputs[inputs["setting"] == inp]
-        against = str(own["against"].iloc[0]) if len(own) and "against" in own else "privileged"
+        against = str(own["against"].iloc[0]) if len(own) else ""
         against = _PRIVILEGED if against == "privileged" else against
         if not len(own) or (v, against) not in cells:
             continue

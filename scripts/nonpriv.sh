@@ -35,9 +35,10 @@ for p in "${PARTS[@]}"; do
   SETS+=(--set "$p")
   if [[ $p == pose_source=* ]]; then BASES+=(--base "$p"); BASE_TAG=$p; else SWITCH+=("$p"); SWITCH_SETS+=(--set "$p"); fi
 done
-# the tag of the cache and checkpoint folders (fields in config.PRIVILEGED_INPUTS order, as dataset.default_cache)
-TAG=$($PY -c "import sys; from oawam_lite.config import PRIVILEGED_INPUTS as P
-d = dict(a.split('=', 1) for a in sys.argv[1:]); print('__'.join(f'{k}-{d[k]}' for k in P if k in d))" "${PARTS[@]}")
+# the tag of the cache and checkpoint folders: the setting's part of its cache folder's name (dataset.default_cache)
+TAG=$($PY -c "import sys; from oawam_lite.config import get_config; from oawam_lite.dataset import default_cache
+print(default_cache(get_config('$P', **dict(a.split('=', 1) for a in sys.argv[1:]))).name.split('__', 1)[1])" \
+  "${PARTS[@]}")
 ROOT=$DATA/checkpoints/nonpriv_$TAG
 RES=$DATA/results/regen
 TASKS=0,1,2,3,4,5,6,7,8,9

@@ -128,6 +128,11 @@ class Config:
     suites: tuple[str, ...] = ("libero_object",)
     demos_per_task: int = 5  # per task (lite preset: 20 of libero_object, ~25-35 s of CPU each); paper 50
     tasks_per_suite: int = 10  # first k tasks of each suite
+    # the preset whose demonstrations (data/demos/<preset>/<suite>) this one reads; "" = its own. A preset that
+    # differs from another only in what it trains on (lite4: lite's recipe on all four suites) shares its demos
+    # instead of recording them again; its own VQ, cache and checkpoints stay apart (demo_source checks that the
+    # two presets record demonstrations the same way)
+    demo_preset: str = ""
     demo_max_steps: int = 400
     train_demos: int = 0  # train on the first k demos of each task in the cache's train split (0 = all; the demos curve)
     demo_noise: float = 0.0  # DART-style translation noise executed (not recorded) while the expert demonstrates
@@ -284,6 +289,34 @@ PRESETS: dict[str, Config] = {
     ),
 }
 
+# lite4: the lite recipe trained on all four LIBERO suites (issue 14; the paper trains one policy on the four):
+# 20 demos per task of each of the 40 tasks, read from lite's demo folders (demo_preset), with its own VQ stand-in
+# (trained on frames of the four suites), cache and checkpoints. Same model, same updates per stage as lite.
+PRESETS["lite4"] = dataclasses.replace(PRESETS["lite"], name="lite4", suites=SUITES, demo_preset="lite")
+
+# The fields that decide how a demonstration is recorded (sim/demos.py, sim/env.py): two presets that agree on
+# them write the same demo files, so one may read the other's (demo_preset).
+DEMO_FIELDS: tuple[str, ...] = ("demo_max_steps", "demo_noise", "camera_size", "fast_render", "seed")
+
+
+def demo_source(cfg: Config) -> str:
+    """The preset whose demonstrations `cfg` reads: `cfg.demo_preset`, or `cfg.name` where that is empty. A
+    demo_preset that is not a preset, or that records demonstrations differently (DEMO_FIELDS), raises ValueError
+    naming the field and both values."""
+    src = cfg.demo_preset or cfg.name
+    if src == cfg.name:
+        return src
+    if src not in PRESETS:
+        raise ValueError(f"config field 'demo_preset': unknown preset '{src}'.{did_you_mean(src, PRESETS)}")
+    other = PRESETS[src]
+    for f in DEMO_FIELDS:
+        if getattr(other, f) != getattr(cfg, f):
+            raise ValueError(f"config field 'demo_preset': preset '{cfg.name}' reads the demos of '{src}', but they "
+                             f"record demonstrations differently: {f} is {getattr(cfg, f)!r} here and "
+                             f"{getattr(other, f)!r} in '{src}'")
+    return src
+
+
 # A1-A4 variants: each is a set of field overrides on any preset.
 VARIANTS: dict[str, dict] = {
     "V0": {},  # full OA-WAM: key mask and reset hook on
@@ -312,7 +345,7 @@ TRAINING_FIELDS: frozenset[str] = frozenset({
     "grad_clip", "cpu_bf16", "ema_decay", "stage2_trunk", "lora_r", "lora_alpha", "lora_dropout", "seed",
     "flow_draws", "compose_samples", "lambda_world", "lambda_vq", "lambda_compose", "lambda_role",
     "lambda_pose", "vq_token_weight", "compose_ramp_frac", "role_until_frac",
-    "demos_per_task", "train_demos", "demo_max_steps", "demo_noise", "extra",
+    "demos_per_task", "train_demos", "demo_max_steps", "demo_noise", "demo_preset", "extra",
 })
 
 
@@ -323,7 +356,7 @@ TRAINING_FIELDS: frozenset[str] = frozenset({
 BEFORE_FIELD_EXISTED: dict[str, object] = {
     "past_action_tokens": True, "frame_time": "episode", "train_demos": 0,
     "pose_source": "sim", "slot_source": "sim", "roles_from": "bddl", "mesh_grid_mm": 0.0, "flow_noise": 1.0,
-    "cpu_bf16": False, "stage_batch": (0, 0, 0),
+    "cpu_bf16": False, "stage_batch": (0, 0, 0), "demo_preset": "",
 }
 
 

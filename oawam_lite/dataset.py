@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import PRIVILEGED_INPUTS, Config, nonprivileged, perception_inputs
+from .config import PRIVILEGED_INPUTS, Config, demo_source, nonprivileged, perception_inputs
 from .paths import cache_dir, demos_dir
 from .sequence import build_sequence, sequence_layout
 
@@ -310,14 +310,15 @@ def build_cache(cfg: Config, out: Path | None = None, vq=None, labels=None, max_
     from .vq import load_vq
 
     by_suite = {}  # every suite's demos listed and each file's origin checked before any perception is spent
+    src = demo_source(cfg)  # lite4 reads lite's demos
     for suite in cfg.suites:
-        d = demos_dir(cfg.name, suite)
+        d = demos_dir(src, suite)
         if not d.exists():
-            raise FileNotFoundError(f"no demos for suite {suite} at {d}; run `oawam demos --preset {cfg.name} "
+            raise FileNotFoundError(f"no demos for suite {suite} at {d}; run `oawam demos --preset {src} "
                                     f"--suite {suite}` first")
         by_suite[suite] = list_demos(d)
         for path in dict.fromkeys(p for p, _ in by_suite[suite]):
-            check_demo_origin(file_attrs(path), path, suite, cfg.name)
+            check_demo_origin(file_attrs(path), path, suite, src)
     perception = EpisodePerception(cfg, vq if vq is not None else load_vq(cfg), labels)
     print(f"[cache] backends: {perception.backend}")
     episodes = []

@@ -269,11 +269,14 @@ def _run_job(job: dict) -> list[dict]:
 
 def demo_init_states(preset: str, suite: str, task: int) -> list:
     """The recorded initial MuJoCo states (flat arrays) of the preset's demonstrations of `task`, in demo
-    order: the states a policy trained on those demos has seen (the overfit check)."""
+    order: the states a policy trained on those demos has seen (the overfit check). A preset that reads another's
+    demos (`demo_preset`, lite4) gives that preset's."""
+    from .config import demo_source, get_config
     from .data import _demo_keys, _open
     from .paths import demos_dir
     from .sim.env import resolve_task
 
+    preset = demo_source(get_config(preset))
     _, name = resolve_task(suite, task)
     path = demos_dir(preset, suite) / f"{name}_demo.hdf5"
     if not path.exists():

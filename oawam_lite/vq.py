@@ -232,17 +232,20 @@ def demo_frames(cfg: Config, max_frames: int = 4000, stride: int = 2) -> tuple[n
     from .data import list_demos, read_demo  # the demonstrations module (another engineer's)
     from .paths import demos_dir
 
+    from .config import demo_source
+
+    src = demo_source(cfg)  # lite4 reads lite's demos
     frames, eps = [], []
     for suite in cfg.suites:
-        d = demos_dir(cfg.name, suite)
+        d = demos_dir(src, suite)
         for path, i in (list_demos(d) if d.exists() else []):  # (file, demo index) pairs
             rgb = np.asarray(read_demo(path, i)["agentview_rgb"])[::stride]
             eps.append(np.full(len(rgb), len(frames)))
             frames.append(rgb)
     if not frames:
         raise FileNotFoundError(f"no demonstrations for preset '{cfg.name}' under "
-                                f"{[str(demos_dir(cfg.name, s)) for s in cfg.suites]}; run `oawam demos --preset "
-                                f"{cfg.name} --suite <suite>` first")
+                                f"{[str(demos_dir(src, s)) for s in cfg.suites]}; run `oawam demos --preset "
+                                f"{src} --suite <suite>` first")
     f, e = np.concatenate(frames), np.concatenate(eps)
     if len(f) > max_frames:
         keep = np.random.default_rng(cfg.seed).choice(len(f), max_frames, replace=False)
@@ -310,7 +313,7 @@ def _train_vq(cfg, out, frames, episodes, steps, batch, lr, log_every) -> dict:
         is_val = np.zeros(len(images), dtype=bool)
         is_val[rng.choice(len(images), max(1, len(images) // 10), replace=False)] = True
     train_x, val_x = images[~is_val], images[is_val]
-    steps = steps if steps is not None else {"debug": 150, "lite": 400}.get(cfg.name, 3000)
+    steps = steps if steps is not None else {"debug": 150, "lite": 400, "lite4": 400}.get(cfg.name, 3000)
     model = LiteVQ(cfg)
     # start the codebook at encoder outputs so that codes begin in use
     with torch.no_grad():

@@ -108,3 +108,21 @@ def test_a_stage_batch_that_does_not_split_among_ranks_is_named(monkeypatch):
     cfg = get_config("debug", stage=1, stage_batch=(0, 5, 0))
     with pytest.raises(T.TrainError, match=r"stage_batch\[1\] = 5 .*stage_batch=\(0,4,0\)"):
         T.train(cfg, "V0", steps=1, dataset=[{"x": 0}] * 8)
+
+
+def test_lite4_trains_lites_recipe_on_the_four_suites_from_lites_demos():
+    from oawam_lite.config import SUITES, TRAINING_FIELDS, demo_source
+
+    lite, lite4 = get_config("lite"), get_config("lite4")
+    assert lite4.suites == SUITES and demo_source(lite4) == "lite" and demo_source(lite) == "lite"
+    differ = {f.name for f in dataclasses.fields(lite) if getattr(lite, f.name) != getattr(lite4, f.name)}
+    assert differ == {"name", "suites", "demo_preset"}  # the same model and updates: only what it trains on
+
+
+def test_demo_preset_that_records_differently_or_does_not_exist_is_named():
+    from oawam_lite.config import demo_source
+
+    with pytest.raises(ValueError, match=r"demo_noise is 0.0 here and 0.15 in 'lite'"):
+        demo_source(get_config("lite4", demo_noise=0.0))
+    with pytest.raises(ValueError, match="Did you mean 'lite'"):
+        demo_source(get_config("lite4", demo_preset="lit"))

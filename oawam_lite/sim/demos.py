@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import SUITE_MAX_STEPS, Config
+from ..config import SUITE_MAX_STEPS, Config, demo_source
 from ..data import DatasetError, merge_demo_files, num_demos, read_demo, write_demo_file
 from .env import LiberoEnv, resolve_task, task_names
 from .expert import ExpertParams, run_episode
@@ -91,7 +91,7 @@ def file_attributes(env: LiberoEnv, cfg: Config) -> dict:
         bddl_file_name=str(env.bddl_file), bddl_file_content=Path(env.bddl_file).read_text(),
         macros_image_convention="upright",  # the kit stores frames upright; LIBERO's own files say "opengl"
         suite=env.suite, task_name=env.task_name, task_id=env.task_id, instruction=env.instruction,
-        preset=cfg.name, camera_size=env.camera_size, fast_render=env.fast_render,
+        preset=demo_source(cfg), camera_size=env.camera_size, fast_render=env.fast_render,
         expert_site_sizes=ExpertParams().site_sizes,  # how the expert read region extents (expert.ExpertParams)
         demo_step_cap=demo_step_cap(cfg, env.suite),  # an expert episode longer than this was not kept
     )
@@ -179,8 +179,8 @@ def generate_task(cfg: Config, suite: str, task: int, per_task: int, out_dir: Pa
             raise DatasetError(final, "data.attrs['seed_base']", f"is {base}, not this run's seed {seed}: extending "
                                                                  "the file would mix two seed ranges")
         made_for = file_attrs.get("preset")
-        if made_for != cfg.name:
-            raise DatasetError(final, "data.attrs['preset']", f"is {made_for!r}, not {cfg.name!r}: a task file is "
+        if made_for != demo_source(cfg):
+            raise DatasetError(final, "data.attrs['preset']", f"is {made_for!r}, not {demo_source(cfg)!r}: a task file is "
                                                               "extended only with demos of its own preset")
         kept_failures = int(file_attrs.get("expert_failures", 0))
     parts_dir = out_dir / ".parts" / name
@@ -242,7 +242,7 @@ def generate_suite(cfg: Config, suite: str, per_task: int, tasks=None, out_dir: 
         raise ValueError(f"per_task must be a positive int, got {per_task}")
     ids = list(range(min(cfg.tasks_per_suite, len(names)))) if tasks is None else [resolve_task(suite, t)[0]
                                                                                   for t in tasks]
-    out_dir = Path(out_dir) if out_dir is not None else demos_dir(cfg.name, suite)
+    out_dir = Path(out_dir) if out_dir is not None else demos_dir(demo_source(cfg), suite)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     paths = []
@@ -250,7 +250,7 @@ def generate_suite(cfg: Config, suite: str, per_task: int, tasks=None, out_dir: 
         for tid in ids:
             paths.append(generate_task(cfg, suite, tid, per_task, out_dir, seed=seed, progress=bar))
     size = sum(p.stat().st_size for p in paths)
-    summary = dict(suite=suite, preset=cfg.name, tasks=ids, per_task=per_task, files=len(paths),
+    summary = dict(suite=suite, preset=demo_source(cfg), tasks=ids, per_task=per_task, files=len(paths),
                    seconds=round(time.time() - t0, 1), megabytes=round(size / 2**20, 2))
     print("demos:", json.dumps(summary))
     return paths

@@ -45,8 +45,6 @@ import numpy as np
 from .metrics import OSC_POS_SCALE, alpha_kl, probe_batch, slot_type_mass, swap_cosine  # noqa: F401
 from .results import (
     DIAG_COLUMNS,
-    ROLLOUT_COLUMNS,
-    ROLLOUT_EXTRA,
     SLOT_TYPES,
     SWAP_COLUMNS,
     TRAJ_COLUMNS,
@@ -55,8 +53,10 @@ from .results import (
     _key,
     append_rows,
     attn_columns,
+    rollout_columns,
 )
 from .sim.settle import EVAL_SETTLE_STEPS, NOOP
+from .util import host_id
 
 
 # ---- seeds ---------------------------------------------------------------------------------------------------
@@ -261,7 +261,8 @@ def _run_job(job: dict) -> list[dict]:
                              success=r["success"], steps=r["steps"], preset=policy.cfg.name,
                              init_state=ep % job["n_init"], target_lost=r["target_lost"],
                              target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2),
-                             weights_sha256=job.get("weights_sha256", ""), **job.get("row_extra", {})))
+                             weights_sha256=job.get("weights_sha256", ""), host=host_id(),
+                             **job.get("row_extra", {})))
     finally:
         env.close()
     return rows
@@ -479,14 +480,16 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
     out_rows: list[dict] = []
     _BAR.update(k=0, n=0)
 
+    columns = rollout_columns(out_csv)  # with the host, unless out_csv was written before rows recorded it
+
     def on_rows(rows):
-        append_rows(out_csv, rows, ROLLOUT_COLUMNS + ROLLOUT_EXTRA)
+        append_rows(out_csv, rows, columns)
         out_rows.extend(rows)
         _BAR["k"] += sum(bool(r["success"]) for r in rows)
         _BAR["n"] += len(rows)
 
     _run_jobs(jobs, workers, n_todo, f"eval {meta['variant']} {suite} {axis}", on_rows)
-    df = pd.DataFrame(out_rows, columns=list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA))
+    df = pd.DataFrame(out_rows, columns=list(rollout_columns(None)))
     return df.sort_values(["task", "level", "seed", "episode"]).reset_index(drop=True)
 
 

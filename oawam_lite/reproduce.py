@@ -18,10 +18,11 @@ from pathlib import Path
 import pandas as pd
 
 from .results import NOT_SHIPPED_FOLDERS, ROLLOUT_COLUMNS, ROLLOUT_EXTRA, append_rows
+from .util import host_id
 
 REPRO_COLUMNS = ("source_file", "line", "checkpoint", "variant", "suite", "task", "axis", "level", "seed", "episode",
                  "status", "success", "steps", "target_attn", "rerun_success", "rerun_steps", "rerun_target_attn",
-                 "wall_s", "why")
+                 "wall_s", "why", "host", "rerun_host")
 
 
 def shipped_rows(results: Path | str) -> pd.DataFrame:
@@ -169,6 +170,7 @@ def reproduce(results: Path | str, n: int = 20, seed: int = 0, out_csv: Path | s
                        disable=not progress):
         base = {c: row[c] for c in ("source_file", "line", "checkpoint", "variant", "suite", "task", "axis", "level",
                                     "seed", "episode", "success", "steps", "target_attn")}
+        base.update(host=row_host(row), rerun_host=host_id())
         why = _refusal(row)
         t0 = time.time()
         if why:
@@ -182,19 +184,25 @@ def reproduce(results: Path | str, n: int = 20, seed: int = 0, out_csv: Path | s
                            wall_s=round(time.time() - t0, 2), why=f"{type(e).__name__}: {str(e)[:300]}")
             else:
                 diff = [k for k in ("success", "steps", "target_attn") if not _same(_as(row[k], k), r[k])]
+                why = "" if not diff else "differs in " + ", ".join(diff) + (
+                    "" if base["host"] == base["rerun_host"] else
+                    f" (the row was run on {base['host'] or 'a host it does not record'}, re-run on {base['rerun_host']})")
                 res = dict(base, status="match" if not diff else "mismatch", rerun_success=r["success"],
                            rerun_steps=r["steps"], rerun_target_attn=r["target_attn"],
-                           wall_s=round(time.time() - t0, 2), why="" if not diff else "differs in " + ", ".join(diff))
+                           wall_s=round(time.time() - t0, 2), why=why)
         out.append(res)
         if out_csv is not None:
             append_rows(out_csv, [res], REPRO_COLUMNS)
     df = pd.DataFrame(out, columns=list(REPRO_COLUMNS))
     k = int((df["status"] == "match").sum())
     k_success, n_rerun = same_success(df)
+    k_here, n_here = same_host_matches(df)
     print(f"[reproduce] {k} of {len(df)} re-run shipped episodes match their rows exactly "
           f"(success, steps, target attention); {k_success} of the {n_rerun} re-run give the same success; "
+          f"{k_here} of the {n_here} re-run rows run on this host match exactly; "
           f"{int((df['status'] == 'refused').sum())} refused, {int((df['status'] == 'error').sum())} could not be "
           "re-run")
+    print(f"[reproduce] this host: {host_id()}")
     for _, r in df[df["status"] != "match"].iterrows():
         print(f"[reproduce]   {r['status']}: {r['source_file']} line {r['line']} ({r['variant']} task {r['task']} "
               f"{r['axis']}/{r['level']} seed {r['seed']} episode {r['episode']}): {r['why']}"
@@ -212,6 +220,20 @@ def same_success(df: pd.DataFrame) -> tuple[int, int]:
     return int(sum(same)), len(ran)
 
 
+def row_host(row: pd.Series) -> str:
+    """The host a rollout row records (util.host_id), '' for a row written before rows recorded it."""
+    h = row.get("host", "")
+    return "" if pd.isna(h) else str(h)
+
+
+def same_host_matches(df: pd.DataFrame) -> tuple[int, int]:
+    """(exact matches, re-run episodes) among the re-run rows that were run on the host that re-ran them: the ones
+    that must match exactly (a row of another or an unrecorded host may end a step off, `same_success`)."""
+    ran = df[df["status"].isin(("match", "mismatch"))]
+    here = ran[ran["host"].astype(str) == ran["rerun_host"].astype(str)]
+    return int((here["status"] == "match").sum()), len(here)
+
+
 def _as(v, key: str):
     if key == "success":
         return str(v).strip().lower() in ("true", "1")
@@ -222,11 +244,17 @@ def markdown(df: pd.DataFrame) -> str:
     """The comparison as a markdown section for the report."""
     k = int((df["status"] == "match").sum())
     k_success, n_rerun = same_success(df)
+    k_here, n_here = same_host_matches(df)
+    ran = df[df["status"].isin(("match", "mismatch"))]
+    hosts = sorted({h or "not recorded (rows written before the host was)" for h in ran["host"].astype(str)})
     lines = ["# Reproduction check", "",
              f"{k} of {len(df)} shipped episodes, re-run just now from the shipped checkpoints, match their shipped rows "
              f"exactly (success, steps, target attention); {k_success} of the {n_rerun} re-run give the same success "
-             "(on a host other than the one that ran the rows, an episode can end a step earlier or later). The rows "
-             "re-run (file and line of each):", "",
+             "(on a host other than the one that ran the rows, an episode can end a step earlier or later); "
+             f"{k_here} of the {n_here} re-run rows that were run on this host match exactly.", "",
+             f"- this host: {host_id()}",
+             *[f"- the re-run rows' host: {h}" for h in hosts], "",
+             "The rows re-run (file and line of each):", "",
              "| file | line | variant | task | axis | level | episode | shipped success / steps | re-run | status |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for _, r in df.iterrows():

@@ -26,6 +26,9 @@ ROLLOUT_COLUMNS = ("checkpoint", "variant", "suite", "task", "axis", "level", "s
 # mean attention mass of role query r_1 on the target slot, the preset, wall-clock seconds, and the sha256 of
 # the checkpoint's weights (meta.json), which ties each row to the exact weights that produced it
 ROLLOUT_EXTRA = ("preset", "init_state", "target_lost", "target_attn", "wall_s", "weights_sha256")
+# the machine that ran the row (util.host_id: CPU and library versions), last, so that a rollout file written before
+# it existed keeps its header and takes new rows without it (rollout_columns); its rows read back with no host
+HOST_COLUMN = "host"
 # rows of LIBERO-plus's own task files (oawam eval --source liberoplus): the rollout columns, then where the task came
 # from ('liberoplus'), its task file (LIBERO-plus's task name), the variant's parameters read from it and why the
 # policy did not act ('' normally); their `axis` is 'liberoplus_<axis>' and their `episode` LIBERO-plus's task id, so
@@ -79,6 +82,18 @@ def append_rows(path: Path | str, rows: Sequence[dict], columns: Sequence[str]) 
     return atomic_write(path, lambda tmp: tmp.write_text(text, newline=""))
 
 
+def rollout_columns(path: Path | str | None) -> tuple[str, ...]:
+    """The columns of rollout rows written to `path`: ROLLOUT_COLUMNS + ROLLOUT_EXTRA + the host, or without the
+    host where `path` is a rollout file written before the host was recorded (its header is kept: append_rows
+    refuses a header change, and the earlier rows stay as they are)."""
+    old = ROLLOUT_COLUMNS + ROLLOUT_EXTRA
+    if path is not None and Path(path).exists() and Path(path).stat().st_size > 0:
+        with Path(path).open(newline="") as f:
+            if next(csv.reader(f), []) == list(old):
+                return old
+    return old + (HOST_COLUMN,)
+
+
 # ---- resuming: the episodes a result file already holds --------------------------------------------------------
 def _done_episodes(out_csv: Path | str, sha: str) -> set[tuple]:
     """(suite, task, axis, level, seed, episode) cells that `out_csv` already holds for the weights `sha`, so that an
@@ -88,7 +103,8 @@ def _done_episodes(out_csv: Path | str, sha: str) -> set[tuple]:
         return set()
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
-        if reader.fieldnames != list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA):
+        if reader.fieldnames not in (list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA),
+                                     list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA + (HOST_COLUMN,))):
             return set()  # append_rows refuses a foreign header with a clear error
         return {(r["suite"], int(r["task"]), r["axis"], int(r["level"]), int(r["seed"]), int(r["episode"]))
                 for r in reader if r["weights_sha256"] == sha}

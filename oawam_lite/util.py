@@ -4,6 +4,7 @@ atomic file write (temporary name, fsync, rename) that checkpoints, result rows 
 from __future__ import annotations
 
 import difflib
+import functools
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -36,3 +37,40 @@ def atomic_write(path: Path, writer: Callable[[Path], None]) -> Path:
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+@functools.lru_cache(maxsize=1)
+def host_id() -> str:
+    """What a result row records of the machine that ran it: the CPU (model name, family / model, the widest
+    vector unit) and the versions of the libraries an episode's floating point goes through. A closed-loop episode
+    is deterministic per seed on one host; on another CPU or library build it can end a step earlier or later
+    (docs/evaluation.md), so the reproduction check compares rows exactly only where this string is the same."""
+    import platform
+    from importlib import metadata
+
+    cpu, fam, mod, flags = platform.processor() or platform.machine(), "", "", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            k, _, v = line.partition(":")
+            k, v = k.strip(), v.strip()
+            if k == "model name":
+                cpu = v
+            elif k == "cpu family":
+                fam = v
+            elif k == "model":
+                mod = v
+            elif k == "flags":
+                flags = set(v.split())
+                break  # the first core's block is enough
+    except OSError:
+        pass
+    simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2", "neon", "asimd") if f in flags), "")
+    libs = []
+    for pkg in ("mujoco", "numpy", "torch"):
+        try:
+            libs.append(f"{pkg} {metadata.version(pkg)}")
+        except metadata.PackageNotFoundError:
+            pass
+    libc = " ".join(platform.libc_ver()).strip()
+    parts = [cpu + (f" (family {fam} model {mod})" if fam else ""), simd, *libs, libc]
+    return "; ".join(p for p in parts if p)

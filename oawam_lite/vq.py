@@ -229,10 +229,9 @@ def demo_frames(cfg: Config, max_frames: int = 4000, stride: int = 2) -> tuple[n
 
     Reads `oawam_lite.data` (the demonstrations module); raises FileNotFoundError when no demos exist.
     """
+    from .config import demo_source
     from .data import list_demos, read_demo  # the demonstrations module (another engineer's)
     from .paths import demos_dir
-
-    from .config import demo_source
 
     src = demo_source(cfg)  # lite4 reads lite's demos
     frames, eps = [], []

@@ -111,7 +111,7 @@ def test_a_stage_batch_that_does_not_split_among_ranks_is_named(monkeypatch):
 
 
 def test_lite4_trains_lites_recipe_on_the_four_suites_from_lites_demos():
-    from oawam_lite.config import SUITES, TRAINING_FIELDS, demo_source
+    from oawam_lite.config import SUITES, demo_source
 
     lite, lite4 = get_config("lite"), get_config("lite4")
     assert lite4.suites == SUITES and demo_source(lite4) == "lite" and demo_source(lite) == "lite"

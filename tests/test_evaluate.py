@@ -79,9 +79,12 @@ def test_one_rollout_end_to_end_writes_csv_row_and_repeats(debug_checkpoint, tmp
     df = evaluate(debug_checkpoint, "libero_object", episodes=1, seeds=[0], tasks=[0], out_csv=out, max_steps=12,
                   video=tmp_path / "roll.gif")
     rows = pd.read_csv(out)
-    assert list(rows.columns) == list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA)
+    assert list(rows.columns) == list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA) + ["host"]
     assert len(rows) == 1 and len(df) == 1
     r = rows.iloc[0]
+    from oawam_lite.util import host_id
+
+    assert r["host"] == host_id() and "mujoco" in r["host"]  # the machine and libraries that ran the episode
     assert r["checkpoint"].endswith("debug_V0_stage2") and r["variant"] == "V0" and r["preset"] == "debug"
     assert (r["suite"], r["task"], r["axis"], r["level"], r["seed"], r["episode"]) == ("libero_object", 0, "none",
                                                                                         0, 0, 0)
@@ -200,16 +203,30 @@ def test_reproduction_check_matches_reruns_and_names_mismatches_and_refusals(deb
     cells[steps_col] = str(int(cells[steps_col]) + 1)
     text[1] = ",".join(cells)
     # and a row whose weights hash is not the checkpoint's is refused, both hashes named
-    text[2] = text[2].rsplit(",", 1)[0] + "," + "0" * 64
+    sha_col = text[0].split(",").index("weights_sha256")
+    cells2 = text[2].split(",")
+    cells2[sha_col] = "0" * 64
+    text[2] = ",".join(cells2)
     (res / "eval_V0.csv").write_text("\n".join(text) + "\n")
     df = reproduce(res, n=2, progress=False, max_steps=8).set_index("line")
     out = capsys.readouterr().out
     assert df.loc[2, "status"] == "mismatch" and "steps" in df.loc[2, "why"]
+    assert "was run on" not in df.loc[2, "why"]  # the row's host is this one: a mismatch is the kit's, not the host's
+    assert "0 of the 1 re-run rows run on this host match exactly" in out
     assert df.loc[3, "status"] == "refused" and "0" * 64 in df.loc[3, "why"]
     assert "eval_V0.csv line 2" in out and "eval_V0.csv line 3" in out
     assert "0 of 2" in markdown(df.reset_index())
     # a step off is not exact, but the success is the shipped one: counted apart (the refused row is not re-run)
     assert "1 of the 1 re-run give the same success" in out and "1 of the 1 re-run" in markdown(df.reset_index())
+    # the same row as if run on another host: still a mismatch, with both hosts named, and not counted as this host's
+    host_col = text[0].split(",").index("host")
+    cells = text[1].split(",")
+    cells[host_col] = "another cpu; mujoco 0.0"
+    (res / "eval_V0.csv").write_text("\n".join([text[0], ",".join(cells), text[2]]) + "\n")
+    df = reproduce(res, n=2, progress=False, max_steps=8).set_index("line")
+    assert df.loc[2, "status"] == "mismatch" and "the row was run on another cpu; mujoco 0.0, re-run on" in df.loc[2, "why"]
+    assert "0 of the 0 re-run rows run on this host" in capsys.readouterr().out
+    assert "- the re-run rows' host: another cpu; mujoco 0.0" in markdown(df.reset_index())
     # a row whose episode cannot be re-run (here: a task the suite does not have) is reported as such, the other rows
     # still run, and the comparison file keeps every row checked
     task_col = text[0].split(",").index("task")

@@ -187,6 +187,22 @@ def test_append_rows_refuses_other_header(tmp_path):
     assert len(pd.read_csv(p)) == 2
 
 
+def test_rows_record_the_host_but_a_file_written_before_keeps_its_header(tmp_path):
+    from oawam_lite.results import _done_episodes, load_results, rollout_columns
+
+    old, new = tmp_path / "r" / "old.csv", tmp_path / "r" / "new.csv"
+    append_rows(old, _rollouts("V0", "none", 1, 2), COLS)  # a file from before rows recorded the host
+    assert rollout_columns(old) == COLS and rollout_columns(new) == COLS + ("host",)
+    append_rows(old, [dict(r, episode=7, host="h") for r in _rollouts("V0", "none", 1, 1)], rollout_columns(old))
+    append_rows(new, [dict(r, host="h") for r in _rollouts("V1", "none", 1, 2)], rollout_columns(new))
+    assert list(pd.read_csv(old).columns) == list(COLS) and len(pd.read_csv(old)) == 3
+    assert list(pd.read_csv(new).columns) == list(COLS) + ["host"]
+    # both kinds resume (the episodes they hold are found) and read back together, the old rows with no host
+    assert len(_done_episodes(old, "0" * 64)) == 3 and len(_done_episodes(new, "0" * 64)) == 2
+    ro = load_results(tmp_path / "r")["rollouts"][0]
+    assert len(ro) == 5 and ro["host"].isna().sum() == 3 and set(ro["host"].dropna()) == {"h"}
+
+
 def test_axes_are_the_papers_seven():
     from oawam_lite.paper import paper_table
 

@@ -136,12 +136,17 @@ NOT_SHIPPED_FOLDERS = ("tmp", "learning_curve", "studies", "regen")
 # roles_from; docs/design.md): shipped, but read only by the attribution table (`tables.table_attribution`, from
 # this subfolder of the result folder), so that no table of the privileged defaults mixes them into a variant
 NONPRIV_FOLDER = "nonpriv"
+# rows of the lite4 preset (one policy trained on all four LIBERO suites, as the paper trains, issue 14): shipped, but
+# read only by Table 1 (`tables.table1`, from this subfolder), so that no table pools them with the libero_object
+# policies of the lite preset under the same variant name
+FOUR_SUITE_FOLDER = "four_suites"
 
 
 def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, list[str]]:
     """Every CSV under `results` whose header holds `columns`, concatenated; plus their file names. Folders
     named in NOT_SHIPPED_FOLDERS (`tmp`, `learning_curve`, `studies`, `regen`: rows that are not the shipped
-    checkpoints' table rows) and the NONPRIV_FOLDER (read on its own by the attribution table) are skipped.
+    checkpoints' table rows), the NONPRIV_FOLDER (read on its own by the attribution table) and the
+    FOUR_SUITE_FOLDER (read on its own by Table 1) are skipped.
 
     A row repeated by a rerun (same identity columns) is kept once (the last), so appending a rerun never
     double-counts episodes.
@@ -151,7 +156,7 @@ def _read_kind(results: Path, columns: Sequence[str]) -> tuple[pd.DataFrame, lis
     frames, names = [], []
     if results.is_dir():
         for p in sorted(results.rglob("*.csv")):
-            if {*NOT_SHIPPED_FOLDERS, NONPRIV_FOLDER} & set(p.relative_to(results).parts):
+            if {*NOT_SHIPPED_FOLDERS, NONPRIV_FOLDER, FOUR_SUITE_FOLDER} & set(p.relative_to(results).parts):
                 continue  # scratch rows, and rows of non-shipped checkpoints (learning-curve snapshots)
             try:
                 head = pd.read_csv(p, nrows=0)

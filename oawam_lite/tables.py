@@ -44,13 +44,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .config import OSC_POS_SCALE
+from .config import OSC_POS_SCALE, PRESETS, SUITES
 from .paper import markdown_table, paper_table
 from .paths import REPO
 
 # the names marked F401 are not used here; they stay importable from here, as before the split
 from .results import (
     DIAG_COLUMNS,  # noqa: F401
+    FOUR_SUITE_FOLDER,
     NONPRIV_FOLDER,
     ROLLOUT_COLUMNS,  # noqa: F401
     SLOT_TYPES,  # noqa: F401
@@ -167,47 +168,81 @@ def _axes_run(ro: pd.DataFrame, v: str) -> list[str]:
     return [a for a in AXES if axis_rate(ro, v, a).n]
 
 
-def table1(ro: pd.DataFrame, names: list[str], results: Path) -> str:
+def _trained_on(rows: pd.DataFrame) -> str:
+    """What the rows' checkpoints were trained on, read from their presets' `suites` ("all four suites" for
+    config.SUITES), with the preset named: "libero_object (lite)", "all four suites (lite4)"."""
+    out = []
+    for p in sorted(set(rows["preset"].astype(str))) if len(rows) else []:
+        suites = PRESETS[p].suites if p in PRESETS else None
+        what = "suites not known" if suites is None else ("all four suites" if set(suites) == set(SUITES)
+                                                           else ", ".join(suites))
+        out.append(f"{what} ({p})")
+    return "; ".join(out)
+
+
+def table1(ro: pd.DataFrame, names: list[str], results: Path, ro4: pd.DataFrame | None = None) -> str:
+    """Table 1's LIBERO columns: the lite preset's policies (trained on libero_object alone) and, from the result
+    folder's FOUR_SUITE_FOLDER (`ro4`), the lite4 preset's (one policy trained on all four suites, the paper's
+    protocol), each row with the preset it was trained as; then the paper's columns and the pattern check."""
+    ro4 = ro4 if ro4 is not None else ro.iloc[0:0]
     lines = ["# Table 1 (kit): in-distribution success per LIBERO suite (%)", "",
              "Closed-loop rollouts from LIBERO's fixed init states with the suites' standard step limits; success "
              "is the environment's own check. Cells: success [95% Wilson interval] n=episodes (pooled over seeds)."
-             " Avg: unweighted mean over the suites run, normal-approximation interval.", ""]
-    indist = ro[ro["axis"] == "none"] if len(ro) else ro
-    if not len(indist):
+             " Avg: unweighted mean over the suites run, normal-approximation interval. `trained on`: the preset "
+             "`lite` trains on libero_object alone, `lite4` one policy on all four suites (the paper's protocol).", ""]
+    groups = [(d, _trained_on(d), folder) for d, folder in ((ro[ro["axis"] == "none"] if len(ro) else ro, "."),
+                                                            (ro4[ro4["axis"] == "none"] if len(ro4) else ro4,
+                                                             FOUR_SUITE_FOLDER))]
+    if not any(len(g) for g, _, _ in groups):
         lines += [_missing("in-distribution rollouts (axis 'none')", results,
                            "oawam eval --checkpoint data/checkpoints/<V0> --suite libero_object"), ""]
     else:
-        rows = []
-        for v in variants(indist):
-            d = _indist(ro, v)
-            row = {"variant (kit, measured)": v}
-            for s, col in SUITE_COLUMNS.items():
-                row[col] = str(rate_of(d[d["suite"] == s])) if (d["suite"] == s).any() else "not run"
-            row["avg"] = str(_libero_rate(ro, v))
-            row["seed values"] = ",".join(str(x) for x in sorted(set(d["seed"])))  # which seeds, not how many
-            rows.append(row)
-        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, indist), ""]
+        rows, srcs = [], []
+        for indist, label, folder in groups:
+            if not len(indist):
+                continue
+            for v in variants(indist):
+                d = _indist(indist, v)
+                row = {"variant (kit, measured)": v, "trained on": label}
+                for s, col in SUITE_COLUMNS.items():
+                    row[col] = str(rate_of(d[d["suite"] == s])) if (d["suite"] == s).any() else "not run"
+                row["avg"] = str(_libero_rate(indist, v))
+                row["seed values"] = ",".join(str(x) for x in sorted(set(d["seed"])))  # which seeds, not how many
+                rows.append(row)
+            srcs.append(indist.assign(source_file=[(f"{folder}/" if folder != "." else "") + str(f)
+                                                   for f in indist["source_file"]]) if "source_file" in indist
+                        else indist)
+        lines += [markdown_table(pd.DataFrame(rows)), "", _sources(names, pd.concat(srcs)), ""]
+    if not len(groups[1][0]):
+        lines += [f"_The four-suite policy (preset lite4) has no rows yet under `{results / FOUR_SUITE_FOLDER}/`: "
+                  "`oawam train-all --preset lite4 --variants V0,holistic`, then `oawam eval --checkpoint "
+                  f"data/checkpoints/lite4_V0_stage2_x5 --suite <suite> --episodes 50 --out "
+                  f"{results / FOUR_SUITE_FOLDER}/eval_V0_<suite>.csv` for each suite._", ""]
     paper = paper_table("libero_simpler")
     cols = ["family", "method"] + list(SUITE_COLUMNS.values()) + ["libero_avg"]
     lines += ["## The paper's Table 1, LIBERO columns (reported in oa-wam.tex, not measured here)", "",
               markdown_table(paper[cols]), "", "## Pattern check", ""]
     po = paper[paper["method"].str.startswith("OA-WAM")].iloc[0]
-    if len(indist) and "V0" in set(indist["variant"].astype(str)):
-        d = _indist(ro, "V0")
+    checked = False
+    for indist, label, _ in groups:
+        if not (len(indist) and "V0" in set(indist["variant"].astype(str))):
+            continue
+        checked = True
+        d = _indist(indist, "V0")
         for s, col in SUITE_COLUMNS.items():
             if (d["suite"] == s).any():
                 r = rate_of(d[d["suite"] == s])
-                lines.append(f"- {s}: the paper reports {po[col]:.1f}% for OA-WAM; the kit's lite V0 reaches "
-                             f"{r.pct:.1f}% (95% CI {100 * r.lo:.1f}-{100 * r.hi:.1f}, n={r.n}), so the paper's "
-                             f"number {paper_vs_interval(po[col], r)}."
+                lines.append(f"- {s} (V0 trained on {label}): the paper reports {po[col]:.1f}% for OA-WAM; the kit's "
+                             f"lite V0 reaches {r.pct:.1f}% (95% CI {100 * r.lo:.1f}-{100 * r.hi:.1f}, n={r.n}), so "
+                             f"the paper's number {paper_vs_interval(po[col], r)}."
                              + (" The lite model is a few-minute CPU training run on the kit's own scripted "
                                 "demonstrations, not the paper's 7B model; this gap is expected and is the "
                                 "main way the lite results differ from the paper's." if r.hi < po[col] / 100 else ""))
         if "holistic" in set(indist["variant"].astype(str)):
-            lines.append("- " + pattern_sentence("Paper: object slots do not cost in-distribution accuracy "
-                                                 "(OA-WAM at least as good as holistic models)",
-                                                 "V0", _libero_rate(ro, "V0"), "holistic", _libero_rate(ro, "holistic")))
-    else:
+            lines.append(f"- trained on {label}: " + pattern_sentence(
+                "Paper: object slots do not cost in-distribution accuracy (OA-WAM at least as good as holistic "
+                "models)", "V0", _libero_rate(indist, "V0"), "holistic", _libero_rate(indist, "holistic")))
+    if not checked:
         lines.append("- No V0 in-distribution rollouts, so the paper's pattern cannot be checked.")
     return "\n".join(lines) + "\n"
 
@@ -827,7 +862,8 @@ def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("rep
         (out_dir / "tables" / name).write_text(text)
         out.append((title, f"tables/{name}"))
 
-    put("table1_libero.md", "Table 1: in-distribution success per suite", table1(ro, n_ro, results))
+    ro4 = load_results(results / FOUR_SUITE_FOLDER)["rollouts"][0]
+    put("table1_libero.md", "Table 1: in-distribution success per suite", table1(ro, n_ro, results, ro4))
     put("table2_perturbations.md", "Table 2: seven perturbation axes + Geo Avg", table2(ro, n_ro, results))
     put("a1_oa_factorial.md", "A1: V0-V3 key-mask x reset-hook factorial", table_a1(ro, sw, [", ".join(n_ro),
                                                                                           ", ".join(n_sw)], results))

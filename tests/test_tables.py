@@ -144,6 +144,28 @@ def test_write_tables_from_synthetic_csvs(results, tmp_path):
     assert (out / "plots/camera_sweep.png").exists() and (out / "plots/role_attention.png").exists()
 
 
+def test_four_suite_rows_are_table_1s_own_row_and_no_other_tables(results, tmp_path):
+    """The lite4 policy's rows (results/four_suites/) get their own Table 1 row with all four suites and the
+    unweighted average, and are pooled into no other table's V0 (Table 2, A1 read the lite preset's rows)."""
+    from oawam_lite.results import FOUR_SUITE_FOLDER
+
+    before = (lambda o: (write_tables(results, o), (o / "tables/a1_oa_factorial.md").read_text())[1])(tmp_path / "a")
+    assert "has no rows yet" in (tmp_path / "a/tables/table1_libero.md").read_text()
+    rows = []
+    for i, suite in enumerate(("libero_spatial", "libero_object", "libero_goal", "libero_10")):
+        rows += [dict(r, suite=suite, checkpoint="ck/lite4_V0", preset="lite4") for r in _rollouts("V0", "none", 2 + 2 * i, 10)]
+    append_rows(results / FOUR_SUITE_FOLDER / "eval_V0_four.csv", rows, COLS)
+    write_tables(results, tmp_path / "b")
+    t1 = (tmp_path / "b/tables/table1_libero.md").read_text()
+    line = next(x for x in t1.splitlines() if "all four suites (lite4)" in x and x.startswith("| V0"))
+    for k in (2, 4, 6, 8):
+        assert f"{10 * k:.1f} [{100 * wilson(k, 10)[0]:.1f}, {100 * wilson(k, 10)[1]:.1f}] n=10" in line
+    assert str(mean_of_rates([Rate(k, 10) for k in (2, 4, 6, 8)])) in line
+    assert "libero_goal (V0 trained on all four suites (lite4))" in t1 and "has no rows yet" not in t1
+    assert "four_suites/eval_V0_four.csv" in t1
+    assert (tmp_path / "b/tables/a1_oa_factorial.md").read_text() == before  # not pooled into the lite V0
+
+
 def test_missing_csvs_say_so(tmp_path):
     out = tmp_path / "report"
     items = write_tables(tmp_path / "no_results_here", out)
@@ -367,8 +389,8 @@ def test_paper_vs_interval_reads_the_right_way_in_both_directions(tmp_path):
     append_rows(res / "eval.csv", _rollouts("V0", "none", 8, 10)
                 + _rollouts("V0", "none", 100, 100, suite="libero_10"), COLS)
     t1 = _render(res)["t1"]
-    obj = next(line for line in t1.splitlines() if line.startswith("- libero_object:"))
-    lon = next(line for line in t1.splitlines() if line.startswith("- libero_10:"))
+    obj = next(line for line in t1.splitlines() if line.startswith("- libero_object (V0 trained on libero_object (debug)):"))
+    lon = next(line for line in t1.splitlines() if line.startswith("- libero_10 (V0 trained on libero_object (debug)):"))
     assert "the paper reports 99.0%" in obj and "**lies above** the kit's interval" in obj
     assert "this gap is expected" in obj  # the explanation of a shortfall goes with the shortfall only
     assert "the paper reports 95.9%" in lon and "**lies below** the kit's interval" in lon

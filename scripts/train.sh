@@ -16,4 +16,11 @@ done
 # docs/training.md, "Rebuilding the shipped lite checkpoints"); TRAIN_ROOT overrides it
 ROOT=${TRAIN_ROOT:-}
 [[ -z $ROOT && $P == lite ]] && ROOT=$DATA/checkpoints/regen
-$OAWAM train-all --preset "$P" ${VARIANTS:+--variants "$VARIANTS"} ${ROOT:+--root "$ROOT"}
+# NPROC=2: the training under torchrun, one rank per core (DDP on gloo; ~1.9x the updates/s of one process here,
+# docs/training.md), each rank at OMP_NUM_THREADS=1
+if [[ ${NPROC:-1} -gt 1 ]]; then
+  OMP_NUM_THREADS=1 .venv/bin/torchrun --nproc_per_node "$NPROC" -m oawam_lite.cli train-all --preset "$P" \
+    ${VARIANTS:+--variants "$VARIANTS"} ${ROOT:+--root "$ROOT"}
+else
+  $OAWAM train-all --preset "$P" ${VARIANTS:+--variants "$VARIANTS"} ${ROOT:+--root "$ROOT"}
+fi

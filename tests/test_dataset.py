@@ -298,3 +298,35 @@ def test_build_cache_refuses_a_demo_file_of_another_suite_or_preset(tmp_path, mo
         build_cache(cfg, vq=LiteVQ(cfg).eval(), labels=LabelEncoder(cfg, backend="learned"))
     assert value in str(err.value) and wanted in str(err.value) and f"{task}_demo.hdf5" in str(err.value)
     assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob("index.json"))  # nothing half-written
+
+
+def test_a_preset_that_reads_anothers_demos_caches_them_into_its_own_folder(tmp_path, monkeypatch):
+    """lite4 reads lite's demos (config.demo_preset): here a 'debug4' that reads debug's. Its VQ frames and cache come
+    from debug's demo folder (whose files say preset 'debug'), its cache lands in its own folder; a file of debug's
+    folder written for yet another preset is still refused."""
+    import dataclasses
+
+    from oawam_lite import config as config_mod
+    from oawam_lite.data import DatasetError, write_demo_file
+    from oawam_lite.dataset import build_cache
+    from oawam_lite.paths import demos_dir
+    from oawam_lite.vq import demo_frames
+
+    monkeypatch.setenv("OAWAM_DATA", str(tmp_path))
+    monkeypatch.setitem(config_mod.PRESETS, "debug4",
+                        dataclasses.replace(config_mod.PRESETS["debug"], name="debug4", demo_preset="debug"))
+    cfg = get_config("debug4")
+    task = "pick_up_the_ketchup_and_place_it_in_the_basket"
+    path = demos_dir("debug", "libero_object") / f"{task}_demo.hdf5"
+    attrs = dict(macros_image_convention="upright", suite="libero_object", preset="debug", task_name=task,
+                 instruction="pick up the ketchup and place it in the basket")
+    write_demo_file(path, [_demo_episode(cfg, s) for s in range(2)], attrs)
+    assert not demos_dir("debug4", "libero_object").exists()
+    frames, _ = demo_frames(cfg, stride=2)
+    assert len(frames) == 6
+    root = build_cache(cfg, vq=LiteVQ(cfg).eval(), labels=LabelEncoder(cfg, backend="learned"))
+    assert root == tmp_path / "cache" / "debug4" and json.loads((root / "index.json").read_text())["preset"] == "debug4"
+    path.unlink()
+    write_demo_file(path, [_demo_episode(cfg, 0)], dict(attrs, preset="lite"))
+    with pytest.raises(DatasetError, match="'lite'.*'debug'"):
+        build_cache(cfg, vq=LiteVQ(cfg).eval(), labels=LabelEncoder(cfg, backend="learned"), out=tmp_path / "c2")

@@ -4,7 +4,7 @@
 variants of `axis` that build here (`sim.liberoplus.missing_assets` empty; seeded shuffle of LIBERO-plus's list, so
 the same seed picks the same files), and runs each once under LIBERO-plus's protocol: the variant's init state 0,
 10 settle no-ops, the suite's step limit, the env's own success check (`evaluate.run_episode`). One job per variant
-(each needs its own env). Rows: `results.ROLLOUT_COLUMNS + ROLLOUT_EXTRA + LIBEROPLUS_EXTRA`, with axis
+(each needs its own env). Rows: `results.ROLLOUT_COLUMNS + ROLLOUT_EXTRA + LIBEROPLUS_EXTRA` (+ the host), with axis
 `liberoplus_<axis>`, episode = LIBERO-plus's task id, level = LIBERO-plus's difficulty (0 when unknown),
 source `liberoplus`, task_file = LIBERO-plus's task name, lp_params = the variant's parameters, error = why the policy
 did not act ('' normally; a LanguageError where the lite instruction parser finds no scene object in a paraphrase:
@@ -17,7 +17,7 @@ import random
 from collections.abc import Sequence
 from pathlib import Path
 
-from .results import LIBEROPLUS_EXTRA, ROLLOUT_COLUMNS, ROLLOUT_EXTRA, _done_keys, append_rows
+from .results import LIBEROPLUS_EXTRA, ROLLOUT_COLUMNS, ROLLOUT_EXTRA, _done_keys, append_rows, rollout_columns
 
 COLUMNS = ROLLOUT_COLUMNS + ROLLOUT_EXTRA + LIBEROPLUS_EXTRA
 
@@ -30,6 +30,7 @@ def _lp_job(job: dict) -> list[dict]:
 
     from .evaluate import _run_job
     from .language import LanguageError
+    from .util import host_id
 
     t0 = time.time()
     try:
@@ -39,8 +40,8 @@ def _lp_job(job: dict) -> list[dict]:
         return [dict(checkpoint=job["checkpoint_name"], variant=job["variant"], suite=job["suite"], task=job["task"],
                      axis=job["row_axis"], level=job["level"], seed=seed, episode=ep, success=False, steps=0,
                      preset=job["preset"], init_state=0, target_lost=False, target_attn=float("nan"),
-                     wall_s=round(time.time() - t0, 2), weights_sha256=job["weights_sha256"], **job["row_extra"],
-                     error=f"LanguageError: {str(e).split(' (objects')[0]}")]
+                     wall_s=round(time.time() - t0, 2), weights_sha256=job["weights_sha256"], host=host_id(),
+                     **job["row_extra"], error=f"LanguageError: {str(e).split(' (objects')[0]}")]
 
 
 def pick(axis: str, episodes: int, tasks: Sequence[int], seed: int = 0, suite: str = "libero_object",
@@ -90,7 +91,8 @@ def evaluate_liberoplus(checkpoint: Path | str, axis: str, episodes: int = 2, ta
     chosen = pick(axis, episodes, tasks, seed, suite, levels)
     sha = meta.get("weights_sha256", "")
     row_axis = liberoplus.row_axis(axis)
-    done = _done_keys(out_csv, sha, COLUMNS, ("suite", "axis", "seed", "episode"))
+    columns = rollout_columns(out_csv, COLUMNS)  # with the host, unless out_csv was written before rows recorded it
+    done = _done_keys(out_csv, sha, columns, ("suite", "axis", "seed", "episode"))
     jobs = []
     for t, vs in chosen.items():
         for v in vs:
@@ -111,10 +113,10 @@ def evaluate_liberoplus(checkpoint: Path | str, axis: str, episodes: int = 2, ta
     _BAR.update(k=0, n=0)
 
     def on_rows(rows):
-        append_rows(out_csv, rows, COLUMNS)
+        append_rows(out_csv, rows, columns)
         got.extend(rows)
         _BAR["k"] += sum(bool(r["success"]) for r in rows)
         _BAR["n"] += len(rows)
 
     _run_jobs(jobs, workers, len(jobs), f"eval {meta['variant']} liberoplus {axis}", on_rows)
-    return pd.DataFrame(got, columns=list(COLUMNS))
+    return pd.DataFrame(got, columns=list(rollout_columns(None, COLUMNS)))

@@ -82,11 +82,11 @@ def append_rows(path: Path | str, rows: Sequence[dict], columns: Sequence[str]) 
     return atomic_write(path, lambda tmp: tmp.write_text(text, newline=""))
 
 
-def rollout_columns(path: Path | str | None) -> tuple[str, ...]:
-    """The columns of rollout rows written to `path`: ROLLOUT_COLUMNS + ROLLOUT_EXTRA + the host, or without the
-    host where `path` is a rollout file written before the host was recorded (its header is kept: append_rows
-    refuses a header change, and the earlier rows stay as they are)."""
-    old = ROLLOUT_COLUMNS + ROLLOUT_EXTRA
+def rollout_columns(path: Path | str | None, base: Sequence[str] = ROLLOUT_COLUMNS + ROLLOUT_EXTRA) -> tuple[str, ...]:
+    """The columns of rollout rows written to `path`: `base` (ROLLOUT_COLUMNS + ROLLOUT_EXTRA; LIBERO-plus's rows add
+    LIBEROPLUS_EXTRA) + the host, or without the host where `path` is a file written before the host was recorded
+    (its header is kept: append_rows refuses a header change, and the earlier rows stay as they are)."""
+    old = tuple(base)
     if path is not None and Path(path).exists() and Path(path).stat().st_size > 0:
         with Path(path).open(newline="") as f:
             if next(csv.reader(f), []) == list(old):

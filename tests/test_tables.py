@@ -215,6 +215,8 @@ def test_rows_record_the_host_but_a_file_written_before_keeps_its_header(tmp_pat
     old, new = tmp_path / "r" / "old.csv", tmp_path / "r" / "new.csv"
     append_rows(old, _rollouts("V0", "none", 1, 2), COLS)  # a file from before rows recorded the host
     assert rollout_columns(old) == COLS and rollout_columns(new) == COLS + ("host",)
+    lp = COLS + ("source", "task_file", "lp_params", "error")  # LIBERO-plus's rows: the host after their own columns
+    assert rollout_columns(new, lp) == lp + ("host",)
     append_rows(old, [dict(r, episode=7, host="h") for r in _rollouts("V0", "none", 1, 1)], rollout_columns(old))
     append_rows(new, [dict(r, host="h") for r in _rollouts("V1", "none", 1, 2)], rollout_columns(new))
     assert list(pd.read_csv(old).columns) == list(COLS) and len(pd.read_csv(old)) == 3

@@ -683,15 +683,15 @@ class ScriptedExpert:
             yield from self._widen_drawer(site)
             return
         later = [step[1] for step in self.plan[self.plan.index(("open_drawer", site)) + 1:] if step[0] == "pick_place"]
-        pushed = self._in_sweep(j, opendir, thresh, later)
-        for obj, goal_box in pushed:
-            clear = self.drag if self.p.sweep_drag else self.push
+        in_sweep = self._in_sweep(j, opendir, thresh, later)
+        clear = self.drag if self.p.sweep_drag else self.push
+        for obj, goal_box in in_sweep:
             yield from clear(obj, f"out of the sweep of {site}", max_steps=120, goal_box=goal_box)
             if self.failed_reason:
                 return
         # after clearing the sweep the step budget is short (libero_goal 3): one approach waypoint fewer, shorter grips,
         # a 1 cm/step pull. Not the default: on libero_goal 0 (middle drawer) the fast pull lost the handle in 11/20 seeds
-        fast = bool(pushed)
+        fast = bool(in_sweep)
         self.phase = f"open {site}"
         b = m.jnt_bodyid[j]
         geoms = collision_geoms(m, {b})

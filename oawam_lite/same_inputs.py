@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from .config import PRIVILEGED_INPUTS, get_config, nonprivileged
+from .config import PRIVILEGED_INPUTS, demo_source, get_config, nonprivileged
 
 COLUMNS = ["setting", "against", "where", "suite", "task", "axis", "level", "episode", "differs", "unseen", "warning"]
 # the attribution table's cells (scripts/nonpriv.sh): (axis, level, init states), run seed 0
@@ -102,7 +102,7 @@ def check(preset: str, switch: dict, suite: str = "libero_object", tasks=range(1
     t0 = time.time()
     depth_env = None
     try:
-        for path, i in list_demos(demos_dir(preset, suite)):
+        for path, i in list_demos(demos_dir(demo_source(ref_cfg), suite)):  # lite4 reads lite's demos
             demo = read_demo(path, i)
             task, _ = resolve_task(suite, demo["task_name"] or Path(path).name.replace("_demo.hdf5", ""))
             if task not in tasks:

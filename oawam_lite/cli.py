@@ -62,14 +62,19 @@ def _cmd_same_inputs(a: argparse.Namespace) -> None:
     df = check(a.preset, switch, suite=a.suite, tasks=_ints(a.tasks) or range(cfg.tasks_per_suite),
                evals=not a.demos_only, base=base)
     out = Path(a.out)
-    if out.exists():  # a rerun of the same comparison replaces its rows, the other comparisons' rows are kept
+    if out.exists():  # a rerun of the same comparison replaces its rows (same setting, base, suite and group of
+        # episodes: demos or evaluation episodes); the other comparisons' rows are kept. Written to a file beside it,
+        # then renamed over it, so an interruption loses no row
+        key = ["setting", "against", "suite", "where"]
         old = pd.read_csv(out, keep_default_na=False)
-        if len(df):
-            old = old[(old["setting"] != df["setting"].iloc[0]) | (old["against"] != df["against"].iloc[0])]
-        out.unlink()
-        if len(old):
-            append_rows(out, old.to_dict("records"), COLUMNS)
-    append_rows(out, df.to_dict("records"), COLUMNS)
+        redo = set(map(tuple, df[key].astype(str).drop_duplicates().to_numpy())) if len(df) else set()
+        old = old[[tuple(r) not in redo for r in old[key].astype(str).to_numpy()]]
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.unlink(missing_ok=True)
+        append_rows(tmp, old.to_dict("records") + df.to_dict("records"), COLUMNS)
+        tmp.replace(out)
+    else:
+        append_rows(out, df.to_dict("records"), COLUMNS)
     print(summary(df).to_string(index=False))
     print(f"[same-inputs] {len(df)} rows -> {out}")
 

@@ -423,3 +423,31 @@ def test_matches_counts_only_unchanged_episodes(tmp_path):
     assert matches(got, ref, inputs) == {"same": 1, "exact": 0, "of": 1, "differ": []}
     got.loc[1, "success"] = True
     assert matches(got, ref, inputs)["differ"] == [dict(key, init_state=1)]
+
+
+def test_same_inputs_rerun_replaces_only_its_own_suite_and_group(tmp_path, monkeypatch):
+    """`oawam same-inputs --out F` run for another suite keeps the rows of the suites checked before; a rerun of the
+    same (setting, base, suite, demos / episodes) replaces them."""
+    import pandas as pd
+
+    from oawam_lite import cli
+    from oawam_lite import same_inputs as si
+
+    path = _inputs_csv(tmp_path, ["", "slot_names"])  # libero_object: 2 demo rows + 1 eval row
+
+    def fake_check(preset, switch, suite="libero_object", tasks=range(10), evals=True, base=None):
+        return pd.DataFrame([dict(setting="slot_source=visible", against="privileged", where="demo", suite=suite,
+                                  task=3, axis="none", level=0, episode=f"t3:{i}", differs="", unseen="", warning="")
+                             for i in range(3)], columns=si.COLUMNS)
+
+    monkeypatch.setattr(si, "check", fake_check)
+    args = ["same-inputs", "--preset", "debug", "--set", "slot_source=visible", "--demos-only", "--out", str(path)]
+    cli.main(args + ["--suite", "libero_goal"])
+    got = pd.read_csv(path, keep_default_na=False)
+    assert sorted(got.groupby(["suite", "where"]).size().items()) == [
+        (("libero_goal", "demo"), 3), (("libero_object", "demo"), 2), (("libero_object", "eval"), 1)]
+    cli.main(args + ["--suite", "libero_object"])  # libero_object's demo rows replaced, its eval row kept
+    got = pd.read_csv(path, keep_default_na=False)
+    assert sorted(got.groupby(["suite", "where"]).size().items()) == [
+        (("libero_goal", "demo"), 3), (("libero_object", "demo"), 3), (("libero_object", "eval"), 1)]
+    assert not list(tmp_path.glob("*.tmp"))

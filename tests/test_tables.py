@@ -149,7 +149,8 @@ def test_four_suite_rows_are_table_1s_own_row_and_no_other_tables(results, tmp_p
     unweighted average, and are pooled into no other table's V0 (Table 2, A1 read the lite preset's rows)."""
     from oawam_lite.results import FOUR_SUITE_FOLDER
 
-    before = (lambda o: (write_tables(results, o), (o / "tables/a1_oa_factorial.md").read_text())[1])(tmp_path / "a")
+    write_tables(results, tmp_path / "a")
+    before = (tmp_path / "a/tables/a1_oa_factorial.md").read_text()
     assert "has no rows yet" in (tmp_path / "a/tables/table1_libero.md").read_text()
     rows = []
     for i, suite in enumerate(("libero_spatial", "libero_object", "libero_goal", "libero_10")):

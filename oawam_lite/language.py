@@ -493,13 +493,23 @@ def _drop_phrases(parse: dict, absent: list[str]) -> None:
     parse["target"], parse["reference"] = target, reference
 
 
-def disambiguate(parse: dict, positions: dict[str, np.ndarray]) -> dict[str, dict]:
+# a phrase's side adjective -> which end of the candidates' image columns it takes (the viewer's left and right,
+# as LIBERO's instructions say them: in libero_10's "the left plate" is plate_1, at world y -0.3, the left of
+# the agentview image, in all 20 demos' first frames)
+SIDE_WORDS = {"left": min, "right": max}
+
+
+def disambiguate(parse: dict, positions: dict[str, np.ndarray],
+                 image_x: dict[str, float] | None = None) -> dict[str, dict]:
     """Resolve every phrase to one scene instance at t=0 (paper: Qwen3-VL relation graph + first frame).
 
     positions: instance name -> xyz at t=0. For a phrase with several candidates, a spatial relation of the
     parse whose subject is the phrase (next_to, on, in, between, ... but not a goal relation) picks the
-    candidate nearest to the anchor (the midpoint for `between`); otherwise the BDDL's instance is used.
-    Returns phrase -> {'instance', 'method'} with method 'unique', 'relation', or 'bddl'.
+    candidate nearest to the anchor (the midpoint for `between`); otherwise the BDDL's instance is used;
+    otherwise a side adjective of the phrase ("the left plate", `SIDE_WORDS`) picks the leftmost or rightmost
+    candidate in the first image, read from `image_x` (instance -> mean column of its t=0 mask, for the
+    instances that are visible), as a VLM reads it off the picture.
+    Returns phrase -> {'instance', 'method'} with method 'unique', 'relation', 'bddl' or 'side'.
 
     A phrase none of whose instances is in `positions` names nothing in the scene: with a warning, it moves
     to the parse's `unknown` labels (the parse is updated in place: noun_phrases, instances, relations and,
@@ -535,6 +545,11 @@ def disambiguate(parse: dict, positions: dict[str, np.ndarray]) -> dict[str, dic
             break
         if choice is None:
             inst = parse["instances"].get(p)
+            sides = [SIDE_WORDS[w] for w in p.split() if w in SIDE_WORDS]
+            seen = [c for c in cands if image_x and c in image_x]
+            if (inst is None or inst not in positions) and len(sides) == 1 and len(seen) > 1:
+                out[p] = {"instance": sides[0](seen, key=lambda c: image_x[c]), "method": "side"}
+                continue
             if inst is None or inst not in positions:
                 inst = cands[0]
                 warnings.warn(f"phrase {p!r} is ambiguous ({cands}) and neither a relation nor the BDDL resolves it; "

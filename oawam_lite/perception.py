@@ -317,7 +317,8 @@ class EpisodePerception:
             where = {n: (e if e is not None else np.full(3, FAR)) for n, e in est.items()}
         else:
             where = {n: poses[n][:3] for n in scene}
-        ground = disambiguate(self.parse, where)  # raises if a phrase is absent
+        cols = {n: float(np.nonzero(seg0 == seg_names.index(n))[1].mean()) for n in scene if n in seen}
+        ground = disambiguate(self.parse, where, image_x=cols)  # raises if a phrase is absent
         for ph, g in ground.items():
             pinned = self.parse["instances"].get(ph)
             if pinned is not None and pinned != g["instance"]:

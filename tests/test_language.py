@@ -93,6 +93,30 @@ def test_disambiguate_at_t0_by_relation():
         disambiguate(p, {"plate_1": pos["plate_1"]})
 
 
+def test_side_adjectives_pick_by_image_column():
+    """libero_10 task 4 without its BDDL goal: "the left plate" and "the right plate" share one head noun. The
+    parser alone cannot tell them apart; the first image can (the viewer's left and right)."""
+    text = "put the white mug on the left plate and put the yellow and white mug on the right plate"
+    p = parse_instruction(text, MUGS)
+    assert p["instances"]["left plate"] is None and p["instances"]["right plate"] is None
+    cols = {"plate_1": 12.0, "plate_2": 50.0, "porcelain_mug_1": 30.0, "white_yellow_mug_1": 20.0}
+    d = disambiguate(p, MUG_POS, image_x=cols)
+    assert d["left plate"] == {"instance": "plate_1", "method": "side"}
+    assert d["right plate"] == {"instance": "plate_2", "method": "side"}
+    cols["plate_1"], cols["plate_2"] = 55.0, 3.0  # swap the plates in the picture: the choice follows
+    d = disambiguate(p, MUG_POS, image_x=cols)
+    assert (d["left plate"]["instance"], d["right plate"]["instance"]) == ("plate_2", "plate_1")
+    # one plate unseen at t=0: the image cannot rank them, so the old fallback warns
+    with pytest.warns(UserWarning) as rec:
+        disambiguate(p, MUG_POS, image_x={"plate_1": 12.0})
+    said = " ".join(str(w.message) for w in rec)
+    assert "'left plate' is ambiguous" in said and "'right plate' is ambiguous" in said
+    # a BDDL pin still wins over the picture
+    q = parse_instruction(text, task_info("libero_10", 4))
+    assert q["instances"]["left plate"] == "plate_1"
+    assert disambiguate(q, MUG_POS, image_x={"plate_1": 60.0, "plate_2": 1.0})["left plate"]["instance"] == "plate_1"
+
+
 # ---- unseen wordings (none of them from the language perturbation's templates) -------------------
 POS = {"akita_black_bowl_1": np.array([0.3, 0.0, 0.9]), "akita_black_bowl_2": np.array([-0.1, 0.2, 0.9]),
        "glazed_rim_porcelain_ramekin_1": np.array([-0.12, 0.25, 0.9]), "plate_1": np.array([0.0, -0.2, 0.9]),

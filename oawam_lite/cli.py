@@ -56,6 +56,7 @@ def _cmd_same_inputs(a: argparse.Namespace) -> None:
 
     from .results import append_rows
     from .same_inputs import COLUMNS, check, summary
+    from .util import atomic_write
 
     cfg = get_config(a.preset)
     switch, base = _parse_sets(cfg, a.set or []), _parse_sets(cfg, a.base or [])
@@ -69,10 +70,7 @@ def _cmd_same_inputs(a: argparse.Namespace) -> None:
         old = pd.read_csv(out, keep_default_na=False)
         redo = set(map(tuple, df[key].astype(str).drop_duplicates().to_numpy())) if len(df) else set()
         old = old[[tuple(r) not in redo for r in old[key].astype(str).to_numpy()]]
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.unlink(missing_ok=True)
-        append_rows(tmp, old.to_dict("records") + df.to_dict("records"), COLUMNS)
-        tmp.replace(out)
+        atomic_write(out, lambda tmp: append_rows(tmp, old.to_dict("records") + df.to_dict("records"), COLUMNS))
     else:
         append_rows(out, df.to_dict("records"), COLUMNS)
     print(summary(df).to_string(index=False))

@@ -1,6 +1,6 @@
 """Figures the notebooks and the report share: the architecture (Fig. 2), paper-vs-kit bars, and the plots of
-the result CSVs that `tables.write_tables` draws (radar over the seven axes, success vs camera level,
-role-query attention over slot types, top-down end-effector paths under a swap).
+the result CSVs that `tables.write_tables` draws (radar over the seven axes, success vs camera level, success
+per task of the four-suite policies, role-query attention over slot types, top-down end-effector paths under a swap).
 
 No function here chooses matplotlib's backend. The result plots draw on a `matplotlib.figure.Figure` with its
 own Agg canvas (`FigureCanvasAgg`) and write a PNG: they work headless and never touch pyplot's state, so a
@@ -152,6 +152,47 @@ def plot_camera_sweep(ro: pd.DataFrame, path: Path) -> Path | None:
     ax.set_ylim(-5, 105)
     ax.set_title("Success vs camera shift (95% Wilson intervals)", fontsize=10)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_per_task(ro: pd.DataFrame, path: Path, suites: tuple[str, ...] = ("libero_spatial", "libero_object",
+                                                                         "libero_goal", "libero_10")) -> Path | None:
+    """In-distribution success per task, one panel per suite, one bar per variant with its 95% Wilson interval
+    and the episode count under it (the four-suite rows of Table 1: which tasks make a suite's rate)."""
+    ind = ro[ro["axis"] == "none"] if len(ro) else ro
+    ind = ind[ind["suite"].isin(suites)] if len(ind) else ind
+    if not len(ind):
+        return None
+    run = [s for s in suites if (ind["suite"] == s).any()]
+    vs = variants(ind)
+    fig = _figure(figsize=(10, 2.4 * len(run) + 0.4))
+    axes = np.atleast_1d(fig.subplots(len(run), 1, sharex=True))
+    w = 0.8 / max(len(vs), 1)
+    for ax, s in zip(axes, run):
+        d = ind[ind["suite"] == s]
+        tasks = sorted(set(int(t) for t in d["task"]))
+        for j, v in enumerate(vs):
+            dv = d[d["variant"].astype(str) == v]
+            rs = [rate_of(dv[dv["task"].astype(int) == t]) for t in tasks]
+            x = np.array(tasks) + (j - (len(vs) - 1) / 2) * w
+            ok = np.array([r.n > 0 for r in rs])
+            p = np.array([r.pct if r.n else np.nan for r in rs])
+            err = np.array([[r.pct - 100 * r.lo if r.n else 0 for r in rs], [100 * r.hi - r.pct if r.n else 0 for r in rs]])
+            tot = rate_of(dv)
+            per = sorted({r.n for r in rs})
+            each = f"{per[0]} per task" if len(per) == 1 else f"{per[0]}-{per[-1]} per task"
+            ax.bar(x[ok], p[ok], width=w, yerr=err[:, ok], capsize=2,
+                   label=f"kit {v} (measured): {tot.pct:.1f}%, n={tot.n} ({each})")
+        ax.set_xticks(tasks, [str(t) for t in tasks], fontsize=8)
+        ax.set_ylim(0, 125)
+        ax.set_yticks([0, 20, 40, 60, 80, 100])
+        ax.set_ylabel("success (%)", fontsize=8)
+        ax.set_title(s, fontsize=9, loc="left")
+        ax.legend(fontsize=7, loc="upper center", ncol=len(vs), frameon=False)
+    axes[-1].set_xlabel("task id")
+    fig.suptitle("In-distribution success per task (95% Wilson intervals; measured)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path

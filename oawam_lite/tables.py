@@ -846,7 +846,7 @@ def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("rep
 
     Reads only the result CSVs under `results`; a table whose CSV is missing says so.
     """
-    from .plots import plot_camera_sweep, plot_radar, plot_role_attention, plot_swap_trajectories
+    from .plots import plot_camera_sweep, plot_per_task, plot_radar, plot_role_attention, plot_swap_trajectories
 
     results, out_dir = Path(results), Path(out_dir)
     if results.exists() and not results.is_dir():
@@ -881,6 +881,8 @@ def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("rep
         out.append(("All rollout rows used above (CSV)", "tables/rollouts_all.csv"))
     for fn, name, title, src in ((plot_radar, "radar_axes.png", "Plot: radar over the seven axes", ro),
                                  (plot_camera_sweep, "camera_sweep.png", "Plot: success vs camera level (V0, V1)", ro),
+                                 (plot_per_task, "per_task_four_suites.png",
+                                  "Plot: success per task, the four-suite policies (lite4)", ro4),
                                  (plot_role_attention, "role_attention.png", "Plot: role-query attention over slot types", dg),
                                  (plot_swap_trajectories, "swap_trajectories.png",
                                   "Plot: top-down ee trajectories under a swap", tr)):

@@ -149,14 +149,18 @@ def test_four_suite_rows_are_table_1s_own_row_and_no_other_tables(results, tmp_p
     unweighted average, and are pooled into no other table's V0 (Table 2, A1 read the lite preset's rows)."""
     from oawam_lite.results import FOUR_SUITE_FOLDER
 
-    write_tables(results, tmp_path / "a")
+    items = write_tables(results, tmp_path / "a")
     before = (tmp_path / "a/tables/a1_oa_factorial.md").read_text()
     assert "has no rows yet" in (tmp_path / "a/tables/table1_libero.md").read_text()
+    assert not (tmp_path / "a/plots/per_task_four_suites.png").exists()  # the lite rows are not the four-suite plot's
+    assert any("success per task" in t and "not drawn" in t for t, _ in items)
     rows = []
     for i, suite in enumerate(("libero_spatial", "libero_object", "libero_goal", "libero_10")):
         rows += [dict(r, suite=suite, checkpoint="ck/lite4_V0", preset="lite4") for r in _rollouts("V0", "none", 2 + 2 * i, 10)]
     append_rows(results / FOUR_SUITE_FOLDER / "eval_V0_four.csv", rows, COLS)
-    write_tables(results, tmp_path / "b")
+    items = write_tables(results, tmp_path / "b")
+    assert (tmp_path / "b/plots/per_task_four_suites.png").stat().st_size > 1000
+    assert ("Plot: success per task, the four-suite policies (lite4)", "plots/per_task_four_suites.png") in items
     t1 = (tmp_path / "b/tables/table1_libero.md").read_text()
     line = next(x for x in t1.splitlines() if "all four suites (lite4)" in x and x.startswith("| V0"))
     for k in (2, 4, 6, 8):

@@ -522,7 +522,7 @@ def _swap_job(job: dict) -> list[dict]:
             rows.append(dict(ident, preset=policy.cfg.name, init_state=init, target_slot=i, swap_slot=j,
                              target_name=names[i], swap_name=names[j], intervention=sw["intervention"],
                              horizon=job["horizon"], cosine=_sig(cos), residual_norm=_sig(rn),
-                             disp_norm=_sig(dn), weights_sha256=job["weights_sha256"]))
+                             disp_norm=_sig(dn), weights_sha256=job["weights_sha256"], host=host_id()))
             if job.get("traj_csv"):
                 for cond, ee in (("orig", base["ee"]), ("swap", sw["ee"])):
                     traj += [dict(ident, condition=cond, t=t, x=x, y=y, z=z) for t, (x, y, z) in enumerate(ee)]
@@ -569,7 +569,7 @@ def _diag_job(job: dict) -> list[dict]:
                                    r["role_target"][1]) for r in recs]
             row = dict(checkpoint=job["checkpoint_name"], variant=policy.variant, preset=cfg.name, suite=job["suite"],
                        task=job["task"], axis=job["axis"], level=job["level"], seed=seed, episode=ep,
-                       queries=len(policy.records), weights_sha256=job["weights_sha256"],
+                       queries=len(policy.records), weights_sha256=job["weights_sha256"], host=host_id(),
                        target_attn=round(policy.episode_info()["target_attn"], 5),
                        **{k: round(float(np.nanmean([p[k] for p in probes])), 6)
                           if any(p[k] == p[k] for p in probes) else float("nan")
@@ -614,6 +614,7 @@ def _cells(checkpoint, suite, episodes, seeds, tasks, workers, fn, extra: dict, 
     tasks = _check_run(meta, suite, episodes, tasks)
     sha = meta.get("weights_sha256", "")
     key = ("suite", "task", "axis", "level", "seed", "episode") if "axis" in columns else ("suite", "task", "seed", "episode")
+    columns = rollout_columns(out_csv, columns)  # with the host, unless out_csv was written before rows recorded it
     done = _done_keys(out_csv, sha, columns, key)  # an interrupted run resumes: episodes of these weights are skipped
     axis = extra.get("axis", "none")
     jobs = []

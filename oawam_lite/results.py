@@ -83,9 +83,10 @@ def append_rows(path: Path | str, rows: Sequence[dict], columns: Sequence[str]) 
 
 
 def rollout_columns(path: Path | str | None, base: Sequence[str] = ROLLOUT_COLUMNS + ROLLOUT_EXTRA) -> tuple[str, ...]:
-    """The columns of rollout rows written to `path`: `base` (ROLLOUT_COLUMNS + ROLLOUT_EXTRA; LIBERO-plus's rows add
-    LIBEROPLUS_EXTRA) + the host, or without the host where `path` is a file written before the host was recorded
-    (its header is kept: append_rows refuses a header change, and the earlier rows stay as they are)."""
+    """The columns of result rows written to `path`: `base` (ROLLOUT_COLUMNS + ROLLOUT_EXTRA; LIBERO-plus's rows add
+    LIBEROPLUS_EXTRA; swap binding SWAP_COLUMNS, diagnostics DIAG_COLUMNS + attn_columns) + the host, or without the
+    host where `path` is a file written before the host was recorded (its header is kept: append_rows refuses a
+    header change, and the earlier rows stay as they are)."""
     old = tuple(base)
     if path is not None and Path(path).exists() and Path(path).stat().st_size > 0:
         with Path(path).open(newline="") as f:
@@ -121,7 +122,7 @@ def _done_keys(out_csv: Path | str | None, sha: str, columns: Sequence[str], key
         return set()
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
-        if reader.fieldnames != list(columns):
+        if reader.fieldnames not in (list(columns), list(columns) + [HOST_COLUMN]):
             return set()  # append_rows refuses a foreign header with a clear error
         return {tuple(r[k] for k in key) for r in reader if r["weights_sha256"] == sha}
 

@@ -141,8 +141,11 @@ def test_swap_binding_end_to_end(debug_checkpoint, tmp_path):
     out, traj = tmp_path / "swap.csv", tmp_path / "traj.csv"
     swap_binding(debug_checkpoint, "libero_object", episodes=1, tasks=[0], horizon=6, out_csv=out, traj_csv=traj)
     rows = pd.read_csv(out)
-    assert list(rows.columns) == list(SWAP_COLUMNS) and len(rows) == 1
+    assert list(rows.columns) == list(SWAP_COLUMNS) + ["host"] and len(rows) == 1
     r = rows.iloc[0]
+    from oawam_lite.util import host_id
+
+    assert r["host"] == host_id()
     assert r["intervention"] == "address" and r["target_slot"] == 1 and r["swap_slot"] >= 2
     assert r["target_name"] != r["swap_name"] and -1.0 <= r["cosine"] <= 1.0
     assert r["residual_norm"] > 0  # swapping two addresses changed where the arm went
@@ -254,12 +257,19 @@ def test_diagnostics_end_to_end_row_and_resume(debug_checkpoint, tmp_path):
     diagnostics(debug_checkpoint, "libero_object", episodes=1, tasks=[0], horizon=6, out_csv=out)
     rows = pd.read_csv(out)
     cfg_roles = len([c for c in rows.columns if c.startswith("attn_r") and c.endswith("_robot")])
-    assert list(rows.columns) == list(DIAG_COLUMNS + attn_columns(cfg_roles)) and len(rows) == 1
+    assert list(rows.columns) == list(DIAG_COLUMNS + attn_columns(cfg_roles)) + ["host"] and len(rows) == 1
     r = rows.iloc[0]
     assert r["queries"] >= 1 and 0.0 <= r["target_attn"] <= 1.0
     assert r["weights_sha256"] == read_meta(debug_checkpoint)["weights_sha256"]
     again = diagnostics(debug_checkpoint, "libero_object", episodes=1, tasks=[0], horizon=6, out_csv=out)
     assert len(again) == 0 and len(pd.read_csv(out)) == 1
+    # a file written before rows recorded the host keeps its header; its rows resume and append without the host
+    old = tmp_path / "diag_old.csv"
+    old.write_text(pd.read_csv(out).drop(columns=["host"]).to_csv(index=False))
+    assert len(diagnostics(debug_checkpoint, "libero_object", episodes=1, tasks=[0], horizon=6, out_csv=old)) == 0
+    diagnostics(debug_checkpoint, "libero_object", episodes=2, tasks=[0], horizon=6, out_csv=old)
+    rows = pd.read_csv(old)
+    assert "host" not in rows.columns and list(rows["episode"]) == [0, 1]
 
 
 @pytest.mark.sim

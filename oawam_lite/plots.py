@@ -159,8 +159,9 @@ def plot_camera_sweep(ro: pd.DataFrame, path: Path) -> Path | None:
 
 def plot_per_task(ro: pd.DataFrame, path: Path, suites: tuple[str, ...] = ("libero_spatial", "libero_object",
                                                                          "libero_goal", "libero_10")) -> Path | None:
-    """In-distribution success per task, one panel per suite, one bar per variant with its 95% Wilson interval
-    and the episode count under it (the four-suite rows of Table 1: which tasks make a suite's rate)."""
+    """In-distribution success per task, one panel per suite, one bar per variant with its 95% Wilson interval,
+    each variant's rate and episode counts in the legend (the four-suite rows of Table 1: which tasks make a
+    suite's rate). A variant with no rows in a suite gets no bars there."""
     ind = ro[ro["axis"] == "none"] if len(ro) else ro
     ind = ind[ind["suite"].isin(suites)] if len(ind) else ind
     if not len(ind):
@@ -175,6 +176,8 @@ def plot_per_task(ro: pd.DataFrame, path: Path, suites: tuple[str, ...] = ("libe
         tasks = sorted(set(int(t) for t in d["task"]))
         for j, v in enumerate(vs):
             dv = d[d["variant"].astype(str) == v]
+            if not len(dv):
+                continue
             rs = [rate_of(dv[dv["task"].astype(int) == t]) for t in tasks]
             x = np.array(tasks) + (j - (len(vs) - 1) / 2) * w
             ok = np.array([r.n > 0 for r in rs])
@@ -183,7 +186,7 @@ def plot_per_task(ro: pd.DataFrame, path: Path, suites: tuple[str, ...] = ("libe
             tot = rate_of(dv)
             per = sorted({r.n for r in rs})
             each = f"{per[0]} per task" if len(per) == 1 else f"{per[0]}-{per[-1]} per task"
-            ax.bar(x[ok], p[ok], width=w, yerr=err[:, ok], capsize=2,
+            ax.bar(x[ok], p[ok], width=w, yerr=err[:, ok], capsize=2, color=f"C{j}",  # one colour per variant
                    label=f"kit {v} (measured): {tot.pct:.1f}%, n={tot.n} ({each})")
         ax.set_xticks(tasks, [str(t) for t in tasks], fontsize=8)
         ax.set_ylim(0, 125)

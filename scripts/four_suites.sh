@@ -26,9 +26,9 @@ IFS=, read -r -a VS <<< "$VARIANTS"
 for V in "${VS[@]}"; do
   NPROC=2 VARIANTS=$V bash scripts/train.sh $P   # demos (skipped when there), VQ, cache, the variant's chain
   CK=$($PY -c "from oawam_lite.plan import final; print(final('$P', '$V'))")
-  # Two passes: init states 0-9 of every suite first (400 episodes, a first Table 1 row with n = 100 per suite), then
-  # init states 10-49 (`--episodes 50` skips the 0-9 already in the file).
-  for N in 10 50; do
+  # Two passes: init states 0-4 of every suite first (200 episodes, a first Table 1 row with n = 50 per suite, ~25 min),
+  # then init states 5-49 (`--episodes 50` skips the 0-4 already in the file).
+  for N in 5 50; do
     for S in libero_spatial libero_object libero_goal libero_10; do
       OMP_NUM_THREADS=1 .venv/bin/oawam eval --checkpoint "$CK" --suite $S --episodes $N --tasks 0,1,2,3,4,5,6,7,8,9 \
         --workers "${WORKERS:-2}" --out "$OUT/eval_${V}_${S}.csv"

@@ -171,7 +171,7 @@ def plot_per_task(ro: pd.DataFrame, path: Path, suites: tuple[str, ...] = ("libe
     fig = _figure(figsize=(10, 2.4 * len(run) + 0.4))
     axes = np.atleast_1d(fig.subplots(len(run), 1, sharex=True))
     w = 0.8 / max(len(vs), 1)
-    for ax, s in zip(axes, run):
+    for ax, s in zip(axes, run, strict=True):
         d = ind[ind["suite"] == s]
         tasks = sorted(set(int(t) for t in d["task"]))
         for j, v in enumerate(vs):

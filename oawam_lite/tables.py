@@ -235,9 +235,9 @@ def table1(ro: pd.DataFrame, names: list[str], results: Path, ro4: pd.DataFrame 
                 lines.append(f"- {s} (V0 trained on {label}): the paper reports {po[col]:.1f}% for OA-WAM; the kit's "
                              f"lite V0 reaches {r.pct:.1f}% (95% CI {100 * r.lo:.1f}-{100 * r.hi:.1f}, n={r.n}), so "
                              f"the paper's number {paper_vs_interval(po[col], r)}."
-                             + (" The lite model is a small model trained on one or two CPU cores for under three hours on "
-                                "the kit's own scripted demonstrations (20 per task), not the paper's 7B model; "
-                                "this gap is expected and is the main way the lite results differ from the "
+                             + (" The lite model is a small model trained on one or two CPU cores for under three "
+                                "hours on the kit's own scripted demonstrations (20 per task), not the paper's 7B "
+                                "model; this gap is expected and is the main way the lite results differ from the "
                                 "paper's." if r.hi < po[col] / 100 else ""))
         if "holistic" in set(indist["variant"].astype(str)):
             lines.append(f"- trained on {label}: " + pattern_sentence(

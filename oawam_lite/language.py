@@ -545,12 +545,12 @@ def disambiguate(parse: dict, positions: dict[str, np.ndarray],
             break
         if choice is None:
             inst = parse["instances"].get(p)
-            sides = [SIDE_WORDS[w] for w in p.split() if w in SIDE_WORDS]
-            seen = [c for c in cands if image_x and c in image_x]
-            if (inst is None or inst not in positions) and len(sides) == 1 and len(seen) > 1:
-                out[p] = {"instance": sides[0](seen, key=lambda c: image_x[c]), "method": "side"}
-                continue
             if inst is None or inst not in positions:
+                sides = [SIDE_WORDS[w] for w in p.split() if w in SIDE_WORDS]
+                seen = [c for c in cands if image_x and c in image_x]
+                if len(sides) == 1 and len(seen) > 1:
+                    out[p] = {"instance": sides[0](seen, key=lambda c: image_x[c]), "method": "side"}
+                    continue
                 inst = cands[0]
                 warnings.warn(f"phrase {p!r} is ambiguous ({cands}) and neither a relation nor the BDDL resolves it; "
                               f"using {inst}", stacklevel=2)

@@ -308,16 +308,17 @@ class EpisodePerception:
             if not np.isfinite(poses[n]).all():
                 raise ValueError(f"perception: NaN/inf in the pose of '{n}' at t=0")
         seg0 = np.asarray(obs["seg"])
-        seen = {n for n in scene if (seg0 == seg_names.index(n)).any()}
+        mask0 = {n: seg0 == seg_names.index(n) for n in scene}  # each object's t=0 mask, read three ways below
+        seen = {n for n in scene if mask0[n].any()}
         if cfg.slot_source == "visible":  # what a segmenter finds in the first frame
             scene = [n for n in scene if n in seen]
         if cfg.pose_source == "camera":  # the t=0 decisions read the camera estimates too
             pts = backproject(obs["agentview_depth"], np.asarray(obs["agentview_intrinsics"], dtype=np.float64))
-            est = {n: camera_position(pts, seg0 == seg_names.index(n)) for n in scene}
+            est = {n: camera_position(pts, mask0[n]) for n in scene}
             where = {n: (e if e is not None else np.full(3, FAR)) for n, e in est.items()}
         else:
             where = {n: poses[n][:3] for n in scene}
-        cols = {n: float(np.nonzero(seg0 == seg_names.index(n))[1].mean()) for n in scene if n in seen}
+        cols = {n: float(np.nonzero(mask0[n])[1].mean()) for n in scene if n in seen}
         ground = disambiguate(self.parse, where, image_x=cols)  # raises if a phrase is absent
         for ph, g in ground.items():
             pinned = self.parse["instances"].get(ph)

@@ -99,16 +99,9 @@ def rollout_columns(path: Path | str | None, base: Sequence[str] = ROLLOUT_COLUM
 def _done_episodes(out_csv: Path | str, sha: str) -> set[tuple]:
     """(suite, task, axis, level, seed, episode) cells that `out_csv` already holds for the weights `sha`, so that an
     interrupted evaluation resumes where it stopped instead of appending the same episodes twice."""
-    path = Path(out_csv)
-    if not sha or not path.exists() or path.stat().st_size == 0:
-        return set()
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        if reader.fieldnames not in (list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA),
-                                     list(ROLLOUT_COLUMNS + ROLLOUT_EXTRA + (HOST_COLUMN,))):
-            return set()  # append_rows refuses a foreign header with a clear error
-        return {(r["suite"], int(r["task"]), r["axis"], int(r["level"]), int(r["seed"]), int(r["episode"]))
-                for r in reader if r["weights_sha256"] == sha}
+    key = ("suite", "task", "axis", "level", "seed", "episode")
+    cells = _done_keys(out_csv, sha, ROLLOUT_COLUMNS + ROLLOUT_EXTRA, key)
+    return {(s, int(t), a, int(lv), int(se), int(e)) for s, t, a, lv, se, e in cells}
 
 
 def _key(ident: dict, episode: int, key: Sequence[str]) -> tuple:
@@ -116,7 +109,8 @@ def _key(ident: dict, episode: int, key: Sequence[str]) -> tuple:
 
 
 def _done_keys(out_csv: Path | str | None, sha: str, columns: Sequence[str], key: Sequence[str]) -> set[tuple]:
-    """The `key` cells (as strings) that `out_csv` already holds for the weights `sha` (swap / diagnostics)."""
+    """The `key` cells (as strings) that `out_csv` already holds for the weights `sha` (rollouts, swap, diagnostics);
+    its header is `columns`, with or without the host column after them."""
     path = Path(out_csv) if out_csv else None
     if not sha or path is None or not path.exists() or path.stat().st_size == 0:
         return set()

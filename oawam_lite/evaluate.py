@@ -36,7 +36,7 @@ from __future__ import annotations
 import hashlib
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -229,14 +229,13 @@ def _make_env(suite: str, task: int, cfg, axis: str, level: int, seed: int, mesh
     return env
 
 
-def _run_job(job: dict) -> list[dict]:
+def _run_job(job: dict) -> Iterator[dict]:
     """One (checkpoint, suite, task, axis, level, seed) cell: build its env once (perturbed with the run seed,
-    sim.perturb.apply before any reset), run its episodes, return their rows."""
+    sim.perturb.apply before any reset), run its episodes, yield each one's row as soon as it ends."""
     import torch
 
     torch.set_num_threads(1)
     policy = _policy_for(job["checkpoint"], job.get("replan"), job.get("euler_steps"), job.get("noise_pct"))
-    rows = []
     if job.get("liberoplus"):  # one of LIBERO-plus's own task files (evaluate_liberoplus.py): its env and init state
         from .sim import liberoplus
 
@@ -255,17 +254,16 @@ def _run_job(job: dict) -> list[dict]:
                             record=bool(job.get("video")) and i == 0)
             if r.get("frames"):
                 save_video(r["frames"], job["video"])
-            rows.append(dict(checkpoint=job["checkpoint_name"], variant=policy.variant, suite=job["suite"],
-                             task=job["task"], axis=job.get("row_axis", job["axis"]), level=job["level"],
-                             seed=seed, episode=ep,
-                             success=r["success"], steps=r["steps"], preset=policy.cfg.name,
-                             init_state=ep % job["n_init"], target_lost=r["target_lost"],
-                             target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2),
-                             weights_sha256=job.get("weights_sha256", ""), host=host_id(),
-                             **job.get("row_extra", {})))
+            yield dict(checkpoint=job["checkpoint_name"], variant=policy.variant, suite=job["suite"],
+                       task=job["task"], axis=job.get("row_axis", job["axis"]), level=job["level"],
+                       seed=seed, episode=ep,
+                       success=r["success"], steps=r["steps"], preset=policy.cfg.name,
+                       init_state=ep % job["n_init"], target_lost=r["target_lost"],
+                       target_attn=_sig(r["target_attn"], 4), wall_s=round(time.time() - t0, 2),
+                       weights_sha256=job.get("weights_sha256", ""), host=host_id(),
+                       **job.get("row_extra", {}))
     finally:
         env.close()
-    return rows
 
 
 def demo_init_states(preset: str, suite: str, task: int) -> list:
@@ -287,39 +285,87 @@ def demo_init_states(preset: str, suite: str, task: int) -> list:
         return [np.asarray(f["data"][k].attrs["init_state"], dtype=np.float64) for k in _demo_keys(f, path)]
 
 
-def _spawn_pool(workers: int):
+def _spawn_pool(workers: int, queue=None):
     import multiprocessing as mp
 
-    return mp.get_context("spawn").Pool(workers, maxtasksperchild=None)
+    return mp.get_context("spawn").Pool(workers, initializer=_worker_queue, initargs=(queue,))
+
+
+_QUEUE: list = [None]  # in a pool worker: the parent's queue that takes each episode's rows as it ends
+
+
+def _worker_queue(queue) -> None:
+    _QUEUE[0] = queue
+
+
+def _call_job(job: dict) -> int:
+    """Run a job in a pool worker: send each episode's rows to the parent the moment they exist (so an
+    interrupted evaluation keeps every finished episode) and return how many rows were sent."""
+    n = 0
+    for row in job["fn"](job):
+        _QUEUE[0].put([row])
+        n += 1
+    return n
 
 
 def _run_jobs(jobs: list[dict], workers: int, n_episodes: int, desc: str, on_rows) -> None:
-    """Run jobs in-process (workers=1) or over a spawn pool, calling on_rows(rows) as each job finishes."""
+    """Run jobs in-process (workers=1) or over a spawn pool, calling on_rows(rows) with each episode's rows as
+    that episode ends (a job function yields one row per episode). A job that raises stops the run after the
+    rows that arrived before it were handed over, then the error propagates."""
+    import multiprocessing as mp
+    import queue as queue_mod
+
     from tqdm.auto import tqdm
 
     bar = tqdm(total=n_episodes, desc=desc, unit="ep", leave=True, disable=os.environ.get("OAWAM_NO_TQDM") == "1")
+
+    def got(rows):
+        on_rows(rows)
+        bar.update(len(rows))
+        bar.set_postfix(success=f"{_BAR['k']}/{_BAR['n']}")
+
     try:
         if workers <= 1 or len(jobs) <= 1:
             for j in jobs:
-                rows = j["fn"](j)
-                on_rows(rows)
-                bar.update(len(rows))
-                bar.set_postfix(success=f"{_BAR['k']}/{_BAR['n']}")
-        else:
-            with _spawn_pool(min(workers, len(jobs))) as pool:
-                for rows in pool.imap_unordered(_call_job, jobs):
-                    on_rows(rows)
-                    bar.update(len(rows))
-                    bar.set_postfix(success=f"{_BAR['k']}/{_BAR['n']}")
+                for row in j["fn"](j):
+                    got([row])
+            return
+        q = mp.get_context("spawn").Queue()
+        with _spawn_pool(min(workers, len(jobs)), q) as pool:
+            results = pool.imap_unordered(_call_job, jobs)
+            sent = received = finished = 0
+            try:
+                while finished < len(jobs):
+                    try:
+                        rows = q.get(timeout=0.2)
+                    except queue_mod.Empty:
+                        try:
+                            sent += results.next(timeout=0.05)
+                            finished += 1
+                        except mp.TimeoutError:
+                            pass
+                        continue
+                    got(rows)
+                    received += len(rows)
+            except BaseException:
+                while True:  # keep what the other workers already sent, then stop
+                    try:
+                        got(q.get(timeout=0.5))
+                    except queue_mod.Empty:
+                        break
+                raise
+            while received < sent:  # every job ended: the last rows may still be in the queue's pipe
+                try:
+                    rows = q.get(timeout=60)
+                except queue_mod.Empty:
+                    raise RuntimeError(f"{desc}: the workers sent {sent} rows, {received} arrived") from None
+                got(rows)
+                received += len(rows)
     finally:
         bar.close()
 
 
 _BAR = {"k": 0, "n": 0}
-
-
-def _call_job(job: dict) -> list[dict]:
-    return job["fn"](job)
 
 
 def _split(items: list, parts: int) -> list[list]:
@@ -494,13 +540,13 @@ def evaluate(checkpoint: Path | str, suite: str, axis: str = "none", levels: lis
 
 
 # ---- A2: swap binding ---------------------------------------------------------------------------------------
-def _swap_job(job: dict) -> list[dict]:
-    """One (task) cell of swap binding: per episode an unswapped and a swapped rollout of `horizon` steps."""
+def _swap_job(job: dict) -> Iterator[dict]:
+    """One (task) cell of swap binding: per episode an unswapped and a swapped rollout of `horizon` steps; yields
+    each episode's row (its end-effector paths under `_traj` when traj_csv is set) as soon as it ends."""
     import torch
 
     torch.set_num_threads(1)
     policy = _policy_for(job["checkpoint"])
-    rows, traj = [], []
     env = _make_env(job["suite"], job["task"], policy.cfg, "none", 0, 0)
     try:
         for seed, ep in job["episodes"]:
@@ -519,19 +565,20 @@ def _swap_job(job: dict) -> list[dict]:
             cos, rn, dn = swap_cosine(base["ee"], sw["ee"], poses[names[i]][:3], poses[names[j]][:3])
             ident = dict(checkpoint=job["checkpoint_name"], variant=policy.variant, suite=job["suite"],
                          task=job["task"], seed=seed, episode=ep)
-            rows.append(dict(ident, preset=policy.cfg.name, init_state=init, target_slot=i, swap_slot=j,
-                             target_name=names[i], swap_name=names[j], intervention=sw["intervention"],
-                             horizon=job["horizon"], cosine=_sig(cos), residual_norm=_sig(rn),
-                             disp_norm=_sig(dn), weights_sha256=job["weights_sha256"], host=host_id()))
+            row = dict(ident, preset=policy.cfg.name, init_state=init, target_slot=i, swap_slot=j,
+                       target_name=names[i], swap_name=names[j], intervention=sw["intervention"],
+                       horizon=job["horizon"], cosine=_sig(cos), residual_norm=_sig(rn),
+                       disp_norm=_sig(dn), weights_sha256=job["weights_sha256"], host=host_id())
+            traj = []
             if job.get("traj_csv"):
                 for cond, ee in (("orig", base["ee"]), ("swap", sw["ee"])):
                     traj += [dict(ident, condition=cond, t=t, x=x, y=y, z=z) for t, (x, y, z) in enumerate(ee)]
                 for cond, name in (("target", names[i]), ("swap_object", names[j])):
                     x, y, z = poses[name][:3]
                     traj.append(dict(ident, condition=cond, t=-1, x=x, y=y, z=z))
+            yield dict(row, _traj=traj)
     finally:
         env.close()
-    return [dict(r, _traj=traj if k == 0 else []) for k, r in enumerate(rows)]
 
 
 def swap_binding(checkpoint: Path | str, suite: str = "libero_object", episodes: int = 4, seeds: Sequence[int] = (0,),
@@ -550,13 +597,14 @@ def swap_binding(checkpoint: Path | str, suite: str = "libero_object", episodes:
 
 
 # ---- App. I diagnostics -------------------------------------------------------------------------------------
-def _diag_job(job: dict) -> list[dict]:
+def _diag_job(job: dict) -> Iterator[dict]:
+    """One (task, level) cell of the App. I diagnostics; yields each episode's row as soon as it ends."""
     import torch
 
     torch.set_num_threads(1)
     policy = _policy_for(job["checkpoint"])
     cfg = policy.cfg
-    rows, donor = [], None
+    donor = None
     env = _make_env(job["suite"], job["task"], cfg, job["axis"], job["level"], job["seed"])
     try:
         for seed, ep in job["episodes"]:
@@ -578,12 +626,11 @@ def _diag_job(job: dict) -> list[dict]:
             for r in range(cfg.n_roles):
                 for k, st in enumerate(SLOT_TYPES):
                     row[f"attn_r{r}_{st}"] = round(float(m[r, k]), 5) if r < m.shape[0] else float("nan")
-            rows.append(row)
             if policy.records:
                 donor = policy.records[0]["batch"]  # the next episode inserts a distractor of this one
+            yield row
     finally:
         env.close()
-    return rows
 
 
 def diagnostics(checkpoint: Path | str, suite: str = "libero_object", axis: str = "none",
@@ -603,7 +650,7 @@ def diagnostics(checkpoint: Path | str, suite: str = "libero_object", axis: str 
 
 def _cells(checkpoint, suite, episodes, seeds, tasks, workers, fn, extra: dict, out_csv, columns, desc: str,
            levels: Sequence[int] = (0,), extra_out: tuple | None = None):
-    """Shared driver of swap_binding / diagnostics: one job per (task, level), rows appended as jobs finish."""
+    """Shared driver of swap_binding / diagnostics: one job per (task, level), rows appended as episodes end."""
     import pandas as pd
 
     from .checkpoint import read_meta, resolve

@@ -14,7 +14,7 @@ a failed episode of 0 steps); an interrupted run resumes (the task ids a file ho
 from __future__ import annotations
 
 import random
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from .results import LIBEROPLUS_EXTRA, ROLLOUT_COLUMNS, ROLLOUT_EXTRA, _done_keys, append_rows, rollout_columns
@@ -22,7 +22,7 @@ from .results import LIBEROPLUS_EXTRA, ROLLOUT_COLUMNS, ROLLOUT_EXTRA, _done_key
 COLUMNS = ROLLOUT_COLUMNS + ROLLOUT_EXTRA + LIBEROPLUS_EXTRA
 
 
-def _lp_job(job: dict) -> list[dict]:
+def _lp_job(job: dict) -> Iterator[dict]:
     """`evaluate._run_job` on one variant; a policy that refuses the variant's instruction (the lite instruction
     parser finds no object of the scene in it: `language.LanguageError`) gets a failed row (steps 0) that says so
     in `error`, as LIBERO-plus counts an episode its model does not act in."""
@@ -34,14 +34,15 @@ def _lp_job(job: dict) -> list[dict]:
 
     t0 = time.time()
     try:
-        return [dict(r, error="") for r in _run_job(job)]
+        for r in _run_job(job):
+            yield dict(r, error="")
     except LanguageError as e:
         (seed, ep), = job["episodes"]
-        return [dict(checkpoint=job["checkpoint_name"], variant=job["variant"], suite=job["suite"], task=job["task"],
-                     axis=job["row_axis"], level=job["level"], seed=seed, episode=ep, success=False, steps=0,
-                     preset=job["preset"], init_state=0, target_lost=False, target_attn=float("nan"),
-                     wall_s=round(time.time() - t0, 2), weights_sha256=job["weights_sha256"], host=host_id(),
-                     **job["row_extra"], error=f"LanguageError: {str(e).split(' (objects')[0]}")]
+        yield dict(checkpoint=job["checkpoint_name"], variant=job["variant"], suite=job["suite"], task=job["task"],
+                   axis=job["row_axis"], level=job["level"], seed=seed, episode=ep, success=False, steps=0,
+                   preset=job["preset"], init_state=0, target_lost=False, target_attn=float("nan"),
+                   wall_s=round(time.time() - t0, 2), weights_sha256=job["weights_sha256"], host=host_id(),
+                   **job["row_extra"], error=f"LanguageError: {str(e).split(' (objects')[0]}")
 
 
 def pick(axis: str, episodes: int, tasks: Sequence[int], seed: int = 0, suite: str = "libero_object",

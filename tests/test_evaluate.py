@@ -43,6 +43,40 @@ def test_alpha_kl_and_slot_type_mass():
     np.testing.assert_allclose(m[:, SLOT_TYPES.index("padding")], a[:, 4] + a[:, 5])
 
 
+def _rows_job(job):
+    """A stand-in job function (module level, so a spawned worker can import it): yields job['n'] rows, then
+    raises if job['fail'] is set."""
+    import time
+
+    for e in range(job["n"]):
+        yield {"job": job["name"], "episode": e}
+    if job.get("fail"):
+        time.sleep(job["fail"])
+        raise RuntimeError(f"job {job['name']} broke after {job['n']} episodes")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_jobs_hand_over_each_episode_before_a_later_one_fails(workers):
+    """An evaluation that dies keeps every episode that ended: rows reach on_rows one episode at a time, in
+    process and from a spawn pool, and those that came before a job's error are not lost."""
+    from oawam_lite.evaluate import _run_jobs
+
+    got = []
+    jobs = [dict(fn=_rows_job, name="a", n=3), dict(fn=_rows_job, name="b", n=2)]
+    _run_jobs(jobs, workers, 5, "test", got.append)
+    assert all(len(r) == 1 for r in got)  # one call per episode, not one per job
+    assert sorted((r[0]["job"], r[0]["episode"]) for r in got) == [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("b", 1)]
+
+    got.clear()
+    jobs = [dict(fn=_rows_job, name="a", n=2), dict(fn=_rows_job, name="b", n=1, fail=2.0)]
+    with pytest.raises(RuntimeError, match="job b broke after 1 episodes"):
+        _run_jobs(jobs, workers, 3, "test", got.append)
+    kept = {(r[0]["job"], r[0]["episode"]) for r in got}
+    assert ("b", 0) in kept  # the failing job's finished episode was written before the error surfaced
+    if workers == 1:
+        assert kept == {("a", 0), ("a", 1), ("b", 0)}
+
+
 def test_episode_seed_depends_only_on_identity():
     s = episode_seed(0, "libero_object", 3, "camera", 2, 5)
     assert s == episode_seed(0, "libero_object", 3, "camera", 2, 5)

@@ -7,7 +7,9 @@ Run: `oawam bench env` or `.venv/bin/python bench/bench_env.py [--steps 30] [--s
 rendering), profiled into physics (env steps), renders, perception and the model, then the same actions
 replayed in a fresh env with every camera off (physics only); prints episode / physics-only.
 The env leaves out of each render the geoms outside the camera's view (`LiberoEnv.view_culling`, the same
-pixels); `--no-view-culling` adds the same episode with every geom drawn.
+pixels); `--no-view-culling` adds the same episode with every geom drawn. Each render draws only the geoms
+that moved over a cached layer of the still ones (`LiberoEnv.still_layers`, the same pixels);
+`--no-still-layers` adds the same episode with every frame drawn whole.
 `--mesh-grid K` adds the same measurements with the visual meshes on a K mm grid
 (`sim.env.simplify_visual_meshes`): a third row of ms/step, and a second profiled episode (the policy may act
 differently on the changed pixels, so each episode's physics is replayed from its own actions).
@@ -61,10 +63,12 @@ def _timed(obj, name: str, acc: dict, key: str, record: list | None = None):
 
 
 def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mesh_grid_mm: int | None = None,
-                    view_culling: bool = True, repeat: int = 1) -> tuple[float, float, np.ndarray]:
+                    view_culling: bool = True, repeat: int = 1,
+                    still_layers: bool = True) -> tuple[float, float, np.ndarray]:
     """Profile one episode (printed); returns (episode wall, the same actions' physics alone) in seconds and
     the episode's actions.
-    `view_culling=False` draws every geom in every render (`LiberoEnv.view_culling`; the same pixels).
+    `view_culling=False` draws every geom in every render (`LiberoEnv.view_culling`; the same pixels);
+    `still_layers=False` draws every frame whole (`LiberoEnv.still_layers`; the same pixels).
     `repeat`: the episode and its physics replay each run that many times, each in a fresh env, and the fastest
     of each counts (this host is shared: the minimum is the least disturbed run); the profile is the fastest run's."""
     import torch
@@ -78,7 +82,7 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     seed = ev.episode_seed(0, suite, task, "none", 0, init_state)
     acc: dict[str, float] = {}
     actions: list[np.ndarray] = []
-    runs = []  # (wall, profile, result, cull counts, actions) per repetition
+    runs = []  # (wall, profile, result, cull counts, actions, layer counts) per repetition
     render = _timed(ev, "_render_now", acc, "render (agentview RGB + segmentation, on the T frames a query reads)")
     try:
         _timed(policy.perception, "frames", acc, "perception (VQ tokens, masks, slot features)")
@@ -91,16 +95,18 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
             env = ev._make_env(suite, task, policy.cfg, "none", 0, 0, mesh_grid_mm)
             try:
                 env.view_culling = view_culling
+                env.still_layers = still_layers
                 _timed(env, "step", acc, "physics (env.step, cameras off)")
                 t0 = time.perf_counter()
                 r = ev.run_episode(env, policy, suite, task, init_state, seed, SUITE_MAX_STEPS[suite])
                 wall = time.perf_counter() - t0
-                runs.append((wall, dict(acc), r, dict(env.cull_stats), list(actions)))
+                layers = {k: v for k, v in env.layer_stats.items() if isinstance(v, (int, bool))}
+                runs.append((wall, dict(acc), r, dict(env.cull_stats), list(actions), layers))
             finally:
                 env.close()
     finally:
         ev._render_now = render
-    wall, acc, r, cull, actions = min(runs, key=lambda x: x[0])
+    wall, acc, r, cull, actions, layers = min(runs, key=lambda x: x[0])
     if len({x[2]["steps"] for x in runs}) > 1:
         print(f"  note: the repetitions ran {[x[2]['steps'] for x in runs]} steps (each in a fresh env)")
     # the same episode's physics alone: a fresh env, cameras off, the same settle steps and actions
@@ -127,6 +133,9 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     culled = (f"view culling on: {cull['culled']:,} of {cull['triangles']:,} mesh triangles left out "
               f"({100 * cull['culled'] / max(cull['triangles'], 1):.1f}%) over {cull['renders']} renders"
               if view_culling else "view culling off: every geom drawn")
+    culled += (f"; still layers on: {layers['layered']} of {layers['reads']} renders drew only the moving geoms, "
+               f"the still layer drawn {layers['still_draws']} times, {layers['whole']} drawn whole"
+               if still_layers else "; still layers off: every frame drawn whole")
     print(f"{suite} task {task} init state {init_state}: {r['steps']} steps, success {r['success']}, "
           f"checkpoint {checkpoint}, {grid}; {culled}")
     for k, v in acc.items():
@@ -151,12 +160,16 @@ def main() -> None:
     ap.add_argument("--mesh-grid", type=int, default=None, help="also measure the visual meshes on a K mm grid")
     ap.add_argument("--repeat", type=int, default=1,
                     help="--episode: run the episode and its physics replay K times each and keep the fastest")
+    ap.add_argument("--no-still-layers", action="store_true",
+                    help="also profile the same episode with every frame drawn whole (LiberoEnv.still_layers off)")
     ap.add_argument("--no-view-culling", action="store_true",
                     help="also profile the same episode with every geom drawn (LiberoEnv.view_culling off)")
     a, _ = ap.parse_known_args()  # `oawam bench env` passes its own argv through
     if a.episode:
         prof = dict(checkpoint=a.checkpoint, suite=a.suite, task=a.task, init_state=a.init_state, repeat=a.repeat)
         rows = [("LIBERO's meshes", *episode_profile(**prof))]
+        if a.no_still_layers:  # the same pixels, so the same actions: the cost of drawing the still geoms each frame
+            rows.append(("LIBERO's meshes, whole frames", *episode_profile(**prof, still_layers=False)))
         if a.no_view_culling:  # the same pixels, so the same actions: the cost of drawing what is out of view
             rows.append(("LIBERO's meshes, no culling", *episode_profile(**prof, view_culling=False)))
         if a.mesh_grid:

@@ -257,6 +257,49 @@ def test_view_culling_leaves_every_pixel_mask_and_depth_as_it_was():
         assert env.cull_stats is None  # no offscreen context: nothing to cull
 
 
+@pytest.mark.sim
+def test_still_layers_leave_every_pixel_mask_and_depth_as_it_was():
+    """`LiberoEnv.still_layers` (sim.env.layer_still_geoms) draws only the geoms that moved over a cached layer of
+    the still ones: the agentview and wrist images, the instance masks and the metric depth are the same to the bit
+    as whole frames, along an arm motion with an object moved by hand in between (so the layer must be drawn
+    again), on LIBERO's camera and on a moved one (camera axis, level 5); and most renders do draw only the
+    moving geoms (else the check would pass vacuously)."""
+    import mujoco
+
+    from oawam_lite.sim import perturb
+    from oawam_lite.sim.env import LiberoEnv
+
+    for axis in ("none", "camera"):
+        env = LiberoEnv("libero_object", 0, get_config("lite"), depth=True)
+        try:
+            if axis != "none":
+                perturb.apply(env, axis, 5, 3)
+            env.reset(init_state=0)
+            m, d = env.sim.model._model, env.sim.data._data
+            free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+            draws = []
+            for k in range(8):
+                layered = env.observe()
+                draws.append(env.layer_stats["still_draws"])
+                env.still_layers = False
+                whole = env.observe()
+                env.still_layers = True
+                for key in ("agentview_rgb", "eye_in_hand_rgb", "seg", "agentview_depth"):
+                    np.testing.assert_array_equal(whole[key], layered[key], err_msg=f"{axis}, frame {k}: {key}")
+                if k == 4:  # an object jumps 3 cm: the layer that holds it is stale
+                    adr = m.jnt_qposadr[free[0]]
+                    d.qpos[adr:adr + 3] += (0.03, 0.0, 0.0)
+                    env.sim.forward()
+                for _ in range(3):
+                    env.step(np.array([0.2, -0.1, -0.2, 0, 0, 0, -1.0]))
+            stats = env.layer_stats
+            assert stats["layered"] >= 8 and draws[5] > draws[4], (axis, stats, draws)  # the moved object: drawn again
+        finally:
+            env.close()
+    with LiberoEnv("libero_object", 0, get_config("lite"), cameras=False) as env:
+        assert env.layer_stats is None  # no offscreen context: nothing to layer
+
+
 def test_demo_file_of_another_expert_site_sizes_is_refused(tmp_path):
     """A task file whose demos the expert made with other region sizes (`expert_site_sizes`; absent: the shrunk sites
     of every demo set before 2026-12-18) is refused by name instead of being reused or extended, and is kept."""

@@ -257,6 +257,150 @@ def cull_outside_view(env) -> dict[str, int] | None:
     return stats
 
 
+STILL_TOL = 1e-7  # m of position, and of each rotation-matrix entry: a geom that moved less is still (layer_still_geoms)
+ABSORB_TRIANGLES = 20_000  # come-to-rest geoms drawn as moving that are worth drawing the still layer again for
+
+
+def _layer_key(m, d, ctx, cam: int) -> bytes:
+    """What a cached still layer depends on besides the geoms' poses: colours, sizes, meshes, groups, flags, the
+    camera and the lights. A change of any of them redraws the layer."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for a in (m.geom_rgba, m.geom_matid, m.mat_rgba, m.geom_size, m.geom_dataid, m.geom_type, m.geom_group,
+              m.mesh_facenum, np.asarray(ctx.vopt.geomgroup), np.asarray(ctx.vopt.sitegroup),
+              np.asarray(ctx.scn.flags), d.cam_xpos[cam], d.cam_xmat[cam], m.cam_fovy[cam], d.light_xpos,
+              d.light_xdir, m.light_active, m.light_diffuse, m.light_ambient, m.light_specular,
+              np.asarray([m.vis.quality.offsamples])):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.digest()
+
+
+def layer_still_geoms(env) -> dict | None:
+    """Make every offscreen render of `env` draw only the geoms that moved, over a cached layer of those that did
+    not; the pixels, masks and depth are those of one render of everything (to the bit in every check so far:
+    tests/test_sim.py; the one bound is below).
+
+    Per camera and mode (RGB or segmentation) the env keeps a *still layer*: every shown geom that has not moved
+    since it was drawn (the table, the fixtures, the objects at rest; in LIBERO's scenes ~60% of the triangles),
+    with its depth. A render then draws the *moving* geoms alone (those that moved since the camera's previous
+    frame: the robot and whatever it carries or pushes) with their depth, and each pixel takes the nearer of the
+    two. A geom of the layer that has moved more than `STILL_TOL` (1e-7 m, and 1e-7 in each rotation-matrix
+    entry) from where it was drawn makes the layer be drawn again, as does a geom drawn as moving that has come
+    to rest when there are more than `ABSORB_TRIANGLES` of those; `LiberoEnv.reset` and `set_state` forget the
+    layers. Objects at rest creep by ~1e-14-1e-9 m per step under MuJoCo's soft contacts, which is why a
+    tolerance is needed at all: a still geom is drawn up to 1e-7 m from its pose, ~1e-5 of a pixel at 64 px
+    (a pixel spans ~1.5 cm of the table), so only a pixel whose centre lies that close to an edge could differ.
+    None has in any check: the tests, and closed-loop episodes that take the same actions as with whole frames
+    (bench/bench_env.py --no-still-layers; docs/evaluation.md).
+    Sites (the gripper's) are drawn with the moving geoms (in the layer only while nothing moves, and then the
+    layer is drawn again when one of them moves). The composite is a full render because, with shadows, reflections and
+    anti-aliasing off and nothing transparent, a pixel of a full render is the nearest fragment of any geom:
+    where the two layers' depths tie on different pixels, or any precondition does not hold, the frame is drawn
+    whole instead. Returns its live state {on, reads, layered, still_draws, whole}; None where the env has no
+    offscreen context or no hidden geom group."""
+    import mujoco
+
+    sim = env.sim
+    ctx = sim._render_context_offscreen
+    if ctx is None:
+        return None
+    if hasattr(ctx, "oawam_layer_stats"):
+        return ctx.oawam_layer_stats
+    hidden = [g for g in range(len(ctx.vopt.geomgroup)) if not ctx.vopt.geomgroup[g]]
+    if not hidden:
+        return None
+    m, d = sim.model._model, sim.data._data
+    layers: dict = {}  # (camera, segmentation, width, height) -> moving mask, poses drawn, key, image, depth
+    stats = dict(on=True, reads=0, layered=0, still_draws=0, whole=0, layers=layers)
+    render, read = ctx.render, ctx.read_pixels
+    pending: list = []
+
+    def deferred(width, height, camera_id=None, segmentation=False):
+        pending[:] = [(width, height, camera_id, segmentation)]
+
+    def exact_now(cam, shown) -> bool:
+        flags = ctx.scn.flags
+        if not stats["on"] or cam is None or cam < 0 or m.vis.quality.offsamples:
+            return False
+        if flags[mujoco.mjtRndFlag.mjRND_SHADOW] or flags[mujoco.mjtRndFlag.mjRND_REFLECTION]:
+            return False
+        alpha = np.where(m.geom_matid >= 0, m.mat_rgba[np.maximum(m.geom_matid, 0), 3], 1.0)
+        return not np.any(shown & ((m.geom_rgba[:, 3] < 1) | (alpha < 1)))
+
+    def draw(w, h, cam, seg, hide: np.ndarray, sites: bool):
+        saved, sitegroup = m.geom_group[hide].copy(), np.array(ctx.vopt.sitegroup)
+        m.geom_group[hide] = hidden[0]
+        if not sites:
+            ctx.vopt.sitegroup[:] = 0
+        try:
+            render(w, h, camera_id=cam, segmentation=seg)
+            return read(w, h, depth=True, segmentation=seg)
+        finally:
+            m.geom_group[hide] = saved
+            ctx.vopt.sitegroup[:] = sitegroup
+
+    def layered_read(width, height, depth=False, segmentation=False):
+        if not pending:
+            return read(width, height, depth=depth, segmentation=segmentation)
+        (w, h, cam, seg), = pending
+        pending.clear()
+        stats["reads"] += 1
+        shown = np.asarray(ctx.vopt.geomgroup, dtype=bool)[m.geom_group]
+        if not exact_now(cam, shown) or (w, h, bool(seg)) != (width, height, bool(segmentation)):
+            stats["whole"] += 1
+            render(w, h, camera_id=cam, segmentation=seg)
+            return read(width, height, depth=depth, segmentation=segmentation)
+        pose = np.hstack([d.geom_xpos, d.geom_xmat])
+        site_pose = np.hstack([d.site_xpos, d.site_xmat])
+        key = _layer_key(m, d, ctx, cam)
+        lay = layers.get((cam, bool(seg), w, h))
+        if lay is None or lay["key"] != key:
+            lay = layers[(cam, bool(seg), w, h)] = dict(key=key, still=None, prev=None)
+        # moving now: moved since this camera's previous frame (nothing is known to move at the first)
+        moving = (shown & np.any(np.abs(pose - lay["prev"]) > STILL_TOL, axis=1)) if lay["prev"] is not None \
+            else np.zeros(m.ngeom, bool)
+        lay["prev"] = pose
+        redraw = lay["still"] is None
+        if not redraw:  # a geom of the layer moved from where it was drawn, or a site the layer holds did
+            redraw = bool(np.any(lay["still"] & np.any(np.abs(pose - lay["pose"]) > STILL_TOL, axis=1)))
+            redraw |= lay["sites"] is not None and bool(np.any(np.abs(site_pose - lay["sites"]) > STILL_TOL))
+        if not redraw:  # geoms drawn as moving that have come to rest: take them back into the layer
+            spare = shown & ~lay["still"] & ~moving
+            tris = np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH, m.mesh_facenum[np.maximum(m.geom_dataid, 0)], 0)
+            redraw = int(tris[spare].sum()) > ABSORB_TRIANGLES
+        if redraw:
+            lay["still"], lay["pose"] = shown & ~moving, pose
+            with_sites = not moving.any()  # else the sites are drawn with the moving geoms
+            lay["sites"] = site_pose if with_sites else None
+            lay["img"], lay["depth"] = draw(w, h, cam, seg, ~lay["still"], sites=with_sites)
+            stats["still_draws"] += 1
+        still = lay["still"] & shown
+        if not (shown & ~still).any():  # the layer is everything: it is the frame
+            img, dep = lay["img"].copy(), lay["depth"].copy()
+        else:
+            mov, dmov = draw(w, h, cam, seg, still, sites=True)
+            img_s, dep_s = lay["img"], lay["depth"]
+            differ = np.any(mov != img_s, axis=-1)
+            if np.any((dmov == dep_s) & (dmov < 1.0) & differ):  # a tie the z-test would break by draw order
+                stats["whole"] += 1
+                render(w, h, camera_id=cam, segmentation=seg)
+                return read(width, height, depth=depth, segmentation=segmentation)
+            near = dmov < dep_s
+            img = np.where(near[..., None], mov, img_s)
+            dep = np.where(near, dmov, dep_s)
+            stats["layered"] += 1
+        return (img, dep) if depth else img
+
+    def forget():
+        layers.clear()
+
+    ctx.render, ctx.read_pixels = deferred, layered_read
+    stats["forget"] = forget
+    ctx.oawam_layer_stats = stats
+    return stats
+
+
 # ---------------------------------------------------------------------------------- the env
 class LiberoEnv:
     """One LIBERO task, offscreen. See the module docstring for the observation dict.
@@ -281,14 +425,18 @@ class LiberoEnv:
             `scene_properties`, sim/liberoplus.py); none by default.
         view_culling: leave out of each render the mesh geoms outside that camera's view (`cull_outside_view`:
             the same pixels, masks and depth, fewer triangles); False renders every geom (tests, benchmarks).
+        still_layers: draw only the geoms that moved over a cached layer of the still ones (`layer_still_geoms`:
+            the same pixels, masks and depth); False draws every frame whole (tests, benchmarks).
     """
 
     def __init__(self, suite: str, task: int | str, cfg: Config, cameras: bool = True,
                  fast_render: bool | None = None, camera_size: int | None = None, mesh_grid_mm: float | None = None,
                  bddl_file: str | Path | None = None, build_seed: int | None = None, wrist: bool = True,
-                 depth: bool | None = None, env_extra: dict | None = None, view_culling: bool = True) -> None:
+                 depth: bool | None = None, env_extra: dict | None = None, view_culling: bool = True,
+                 still_layers: bool = True) -> None:
         self.suite = suite
         self._view_culling = bool(view_culling)
+        self._still_layers = bool(still_layers)
         self.env_extra = dict(env_extra or {})  # more keyword arguments of LIBERO's env (e.g. scene_properties)
         self.wrist = bool(wrist)
         self.depth = (cfg.pose_source == "camera" and bool(cameras)) if depth is None else bool(depth)
@@ -349,6 +497,9 @@ class LiberoEnv:
         # {on, renders, triangles, culled}: the mesh triangles of every render, and those left out as outside the view
         self.cull_stats = cull_outside_view(self.raw) if self.cameras else None
         self.view_culling = self._view_culling
+        # {on, reads, layered, still_draws, whole}: renders that drew only the moving geoms over a still layer
+        self.layer_stats = layer_still_geoms(self.raw) if self.cameras else None
+        self.still_layers = self._still_layers
         self._refresh_names()
 
     def _refresh_names(self) -> None:
@@ -371,6 +522,22 @@ class LiberoEnv:
         self._view_culling = bool(on)
         if self.cull_stats is not None:
             self.cull_stats["on"] = self._view_culling
+
+    @property
+    def still_layers(self) -> bool:
+        """Does each render draw only the moving geoms over a cached layer of the still ones
+        (`layer_still_geoms`)? Settable."""
+        return self._still_layers
+
+    @still_layers.setter
+    def still_layers(self, on: bool) -> None:
+        self._still_layers = bool(on)
+        if self.layer_stats is not None:
+            self.layer_stats["on"] = self._still_layers  # while off nothing is cached; back on, the poses decide
+
+    def _forget_layers(self) -> None:
+        if getattr(self, "layer_stats", None) is not None:
+            self.layer_stats["forget"]()
 
     def rebuild(self, bddl_file: str | Path | None = None) -> None:
         """Close the MuJoCo env and build it again (e.g. from a modified BDDL), keeping hooks."""
@@ -396,6 +563,7 @@ class LiberoEnv:
         task's initial distribution (numpy's global RNG seeded with `seed` when given)."""
         if seed is not None:
             np.random.seed(int(seed) % (2**32))
+        self._forget_layers()
         self._home_placed_fixtures()
         self._env.reset()  # LIBERO retries RandomizationError itself
         if seed is not None and init_state is None:
@@ -419,6 +587,7 @@ class LiberoEnv:
         for hook in self.post_reset_hooks:
             hook(self)
         self.sim.forward()
+        self._forget_layers()  # the hooks (robot init, layout) may have moved anything
         self._refresh_names()
         self.steps = 0
         return self.observe()
@@ -452,6 +621,7 @@ class LiberoEnv:
             raise ValueError(f"state of length {flat_state.shape[0]} does not fit {self.task_name}'s model ({n})")
         self._env.set_state(flat_state)
         self.sim.forward()
+        self._forget_layers()  # every object jumped: none of them is still against the cached layers
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
         """One 20 Hz control step with a 7-d OSC_POSE delta action in [-1, 1] (gripper: -1 open, +1 close)."""

@@ -1,5 +1,6 @@
 """LiberoEnv: the obs contract of docs/interfaces.md on a real LIBERO task, bad input, memory."""
 
+import contextlib
 import json
 
 import numpy as np
@@ -222,22 +223,35 @@ def test_mesh_grid_changes_the_render_only():
         get_config("lite", mesh_grid_mm=-1.0)
 
 
-@pytest.mark.sim
-def test_view_culling_leaves_every_pixel_mask_and_depth_as_it_was():
-    """`LiberoEnv.view_culling` (sim.env.cull_outside_view) leaves out the mesh geoms outside each camera's view:
-    the agentview and wrist images, the instance masks and the metric depth are the same to the bit with it on and
-    off, along a random arm motion, on LIBERO's camera and on a moved one (camera axis, level 5); and it does leave
-    triangles out (else the check would pass vacuously)."""
+def _task0_on_two_cameras():
+    """(axis, env): libero_object task 0 at init state 0 with depth, on LIBERO's camera and on a moved one (camera
+    axis, level 5, seed 3); each env is closed before the next is built (one render env per process). Use it inside
+    contextlib.closing, so that a failing check still closes the env."""
     from oawam_lite.sim import perturb
     from oawam_lite.sim.env import LiberoEnv
 
-    rng = np.random.default_rng(0)
     for axis in ("none", "camera"):
         env = LiberoEnv("libero_object", 0, get_config("lite"), depth=True)
         try:
             if axis != "none":
                 perturb.apply(env, axis, 5, 3)
             env.reset(init_state=0)
+            yield axis, env
+        finally:
+            env.close()
+
+
+@pytest.mark.sim
+def test_view_culling_leaves_every_pixel_mask_and_depth_as_it_was():
+    """`LiberoEnv.view_culling` (sim.env.cull_outside_view) leaves out the mesh geoms outside each camera's view:
+    the agentview and wrist images, the instance masks and the metric depth are the same to the bit with it on and
+    off, along a random arm motion, on LIBERO's camera and on a moved one (camera axis, level 5); and it does leave
+    triangles out (else the check would pass vacuously)."""
+    from oawam_lite.sim.env import LiberoEnv
+
+    rng = np.random.default_rng(0)
+    with contextlib.closing(_task0_on_two_cameras()) as envs:
+        for axis, env in envs:
             for _ in range(6):
                 env.view_culling = False
                 before = dict(env.cull_stats)
@@ -251,8 +265,6 @@ def test_view_culling_leaves_every_pixel_mask_and_depth_as_it_was():
                     env.step(rng.uniform(-1.0, 1.0, 7))
             stats = env.cull_stats
             assert stats["renders"] > 0 and 0.03 < stats["culled"] / stats["triangles"] < 0.9, (axis, stats)
-        finally:
-            env.close()
     with LiberoEnv("libero_object", 0, get_config("lite"), cameras=False) as env:
         assert env.cull_stats is None  # no offscreen context: nothing to cull
 
@@ -266,15 +278,10 @@ def test_still_layers_leave_every_pixel_mask_and_depth_as_it_was():
     moving geoms (else the check would pass vacuously)."""
     import mujoco
 
-    from oawam_lite.sim import perturb
     from oawam_lite.sim.env import LiberoEnv
 
-    for axis in ("none", "camera"):
-        env = LiberoEnv("libero_object", 0, get_config("lite"), depth=True)
-        try:
-            if axis != "none":
-                perturb.apply(env, axis, 5, 3)
-            env.reset(init_state=0)
+    with contextlib.closing(_task0_on_two_cameras()) as envs:
+        for axis, env in envs:
             m, d = env.sim.model._model, env.sim.data._data
             free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
             draws = []
@@ -294,8 +301,6 @@ def test_still_layers_leave_every_pixel_mask_and_depth_as_it_was():
                     env.step(np.array([0.2, -0.1, -0.2, 0, 0, 0, -1.0]))
             stats = env.layer_stats
             assert stats["layered"] >= 8 and draws[5] > draws[4], (axis, stats, draws)  # the moved object: drawn again
-        finally:
-            env.close()
     with LiberoEnv("libero_object", 0, get_config("lite"), cameras=False) as env:
         assert env.layer_stats is None  # no offscreen context: nothing to layer
 

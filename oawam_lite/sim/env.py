@@ -40,6 +40,7 @@ from __future__ import annotations
 import gc
 import os
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -208,6 +209,24 @@ def outside_view(model, data, camera_id: int, aspect: float, geoms: np.ndarray) 
     return geoms[out]
 
 
+def _hidden_group(ctx) -> int | None:
+    """The first geom group the offscreen context does not draw (None if it draws all): where a render hook puts the
+    geoms it leaves out of one render."""
+    hidden = [g for g in range(len(ctx.vopt.geomgroup)) if not ctx.vopt.geomgroup[g]]
+    return hidden[0] if hidden else None
+
+
+@contextmanager
+def _geoms_hidden(m, geoms, group: int):
+    """Move `geoms` (ids or a boolean mask) to geom group `group` for the block, then put each back in its own."""
+    saved = m.geom_group[geoms].copy()
+    m.geom_group[geoms] = group
+    try:
+        yield
+    finally:
+        m.geom_group[geoms] = saved
+
+
 def cull_outside_view(env) -> dict[str, int] | None:
     """Make every offscreen render of `env` leave out the mesh geoms outside the rendered camera's view (see
     `outside_view`): each is moved to a hidden geom group for that one render and put back, so the pixels, masks
@@ -224,8 +243,8 @@ def cull_outside_view(env) -> dict[str, int] | None:
         return None
     if hasattr(ctx, "oawam_cull_stats"):
         return ctx.oawam_cull_stats
-    hidden = [g for g in range(len(ctx.vopt.geomgroup)) if not ctx.vopt.geomgroup[g]]
-    if not hidden:
+    hidden = _hidden_group(ctx)
+    if hidden is None:
         return None
     m, d = sim.model._model, sim.data._data
     meshes = np.flatnonzero(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH)
@@ -245,12 +264,8 @@ def cull_outside_view(env) -> dict[str, int] | None:
         if not len(cut):
             return render(width, height, camera_id=camera_id, segmentation=segmentation)
         stats["culled"] += int(np.asarray(m.mesh_facenum)[m.geom_dataid[cut]].sum())
-        saved = m.geom_group[cut].copy()
-        m.geom_group[cut] = hidden[0]
-        try:
+        with _geoms_hidden(m, cut, hidden):
             return render(width, height, camera_id=camera_id, segmentation=segmentation)
-        finally:
-            m.geom_group[cut] = saved
 
     ctx.render = render_culled
     ctx.oawam_cull_stats = stats
@@ -307,8 +322,8 @@ def layer_still_geoms(env) -> dict | None:
         return None
     if hasattr(ctx, "oawam_layer_stats"):
         return ctx.oawam_layer_stats
-    hidden = [g for g in range(len(ctx.vopt.geomgroup)) if not ctx.vopt.geomgroup[g]]
-    if not hidden:
+    hidden = _hidden_group(ctx)
+    if hidden is None:
         return None
     m, d = sim.model._model, sim.data._data
     layers: dict = {}  # (camera, segmentation, width, height) -> moving mask, poses drawn, key, image, depth
@@ -329,16 +344,20 @@ def layer_still_geoms(env) -> dict | None:
         return not np.any(shown & ((m.geom_rgba[:, 3] < 1) | (alpha < 1)))
 
     def draw(w, h, cam, seg, hide: np.ndarray, sites: bool):
-        saved, sitegroup = m.geom_group[hide].copy(), np.array(ctx.vopt.sitegroup)
-        m.geom_group[hide] = hidden[0]
+        sitegroup = np.array(ctx.vopt.sitegroup)
         if not sites:
             ctx.vopt.sitegroup[:] = 0
         try:
-            render(w, h, camera_id=cam, segmentation=seg)
-            return read(w, h, depth=True, segmentation=seg)
+            with _geoms_hidden(m, hide, hidden):
+                render(w, h, camera_id=cam, segmentation=seg)
+                return read(w, h, depth=True, segmentation=seg)
         finally:
-            m.geom_group[hide] = saved
             ctx.vopt.sitegroup[:] = sitegroup
+
+    def whole(w, h, cam, seg, width, height, depth, segmentation):  # one render of everything, as robosuite's
+        stats["whole"] += 1
+        render(w, h, camera_id=cam, segmentation=seg)
+        return read(width, height, depth=depth, segmentation=segmentation)
 
     def layered_read(width, height, depth=False, segmentation=False):
         if not pending:
@@ -348,9 +367,7 @@ def layer_still_geoms(env) -> dict | None:
         stats["reads"] += 1
         shown = np.asarray(ctx.vopt.geomgroup, dtype=bool)[m.geom_group]
         if not exact_now(cam, shown) or (w, h, bool(seg)) != (width, height, bool(segmentation)):
-            stats["whole"] += 1
-            render(w, h, camera_id=cam, segmentation=seg)
-            return read(width, height, depth=depth, segmentation=segmentation)
+            return whole(w, h, cam, seg, width, height, depth, segmentation)
         pose = np.hstack([d.geom_xpos, d.geom_xmat])
         site_pose = np.hstack([d.site_xpos, d.site_xmat])
         key = _layer_key(m, d, ctx, cam)
@@ -383,9 +400,7 @@ def layer_still_geoms(env) -> dict | None:
             img_s, dep_s = lay["img"], lay["depth"]
             differ = np.any(mov != img_s, axis=-1)
             if np.any((dmov == dep_s) & (dmov < 1.0) & differ):  # a tie the z-test would break by draw order
-                stats["whole"] += 1
-                render(w, h, camera_id=cam, segmentation=seg)
-                return read(width, height, depth=depth, segmentation=segmentation)
+                return whole(w, h, cam, seg, width, height, depth, segmentation)
             near = dmov < dep_s
             img = np.where(near[..., None], mov, img_s)
             dep = np.where(near, dmov, dep_s)

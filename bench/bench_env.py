@@ -83,7 +83,7 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     acc: dict[str, float] = {}
     actions: list[np.ndarray] = []
     runs = []  # (wall, profile, result, cull counts, actions, layer counts) per repetition
-    render = _timed(ev, "_render_now", acc, "render (agentview RGB + segmentation, on the T frames a query reads)")
+    render = _timed(ev, "_render_now", acc, "render (agentview RGB, + segmentation for a slot model, on the T frames a query reads)")
     try:
         _timed(policy.perception, "frames", acc, "perception (VQ tokens, masks, slot features)")
         _timed(policy.perception, "reset", acc, "perception reset (labels, roles, addresses at t=0)")

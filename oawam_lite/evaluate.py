@@ -98,10 +98,12 @@ def _render_off(env) -> None:
     env.cameras = False
 
 
-def _render_now(env) -> dict:
-    """Render the current state once and return the full observation (cameras stay off for later steps)."""
+def _render_now(env, masks: bool = True) -> dict:
+    """Render the current state once and return the full observation (cameras stay off for later steps).
+    `masks=False` leaves the segmentation out (the observation then has no 'seg'): for a policy that reads no
+    masks after its first frame (`OAWAMPolicy.reads_masks`), the images and depth are the same."""
     for ob in _camera_observables(env):
-        ob.set_enabled(True)
+        ob.set_enabled(masks or not ob.name.endswith("_segmentation_instance"))
     env.cameras = True
     obs = env.observe()  # refresh: one forced update of every observable, one render per camera
     _render_off(env)
@@ -119,9 +121,12 @@ def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, 
     kept as out['intervention']. `stop_on_success=False` runs all `max_steps` steps (equal-length trajectories
     for the swap comparison). `lazy_render`: render the cameras only on the steps whose frames the policy will
     read (`policy.needs_frame`: the T frames before each query), which cuts the simulator's cost ~4x at T=4,
-    chunk 16; the physics, the success check and the policy's inputs are the same as with rendering on.
+    chunk 16; the physics, the success check and the policy's inputs are the same as with rendering on. A policy
+    that reads no masks after its first frame (the holistic baseline: `policy.reads_masks` False) gets the first
+    frame with its segmentation (perception's reset reads the scene from it) and the later ones without.
     """
     lazy = lazy_render and not record and env.cameras
+    masks = bool(getattr(policy, "reads_masks", True))
     seed_everything(seed)
     obs = env.reset(init_state=init_state)
     # MuJoCo warm-starts its solver from the previous step's accelerations, which survive a reset inside the
@@ -149,7 +154,7 @@ def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, 
             obs, _, done, _ = env.step(policy.select_action(obs))
             steps += 1
             if lazy and policy.needs_frame(steps):
-                obs = _render_now(env)
+                obs = _render_now(env, masks=masks)
             success = success or bool(done)
             if record and "agentview_rgb" in obs:
                 frames.append(obs["agentview_rgb"])

@@ -164,11 +164,11 @@ def camera_position(points: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
 
 # ---- mask-shape descriptor (15-d) ---------------------------------------------------------------
 def _hull_area(points: np.ndarray) -> float:
-    """Area of the convex hull of (n, 2) points (Andrew's monotone chain + shoelace)."""
-    pts = np.unique(points, axis=0)
+    """Area of the convex hull of (n, 2) integer points (Andrew's monotone chain + shoelace), exact: the chain
+    runs on Python ints (a mask's hull is built for every slot of every frame, so numpy scalars would cost)."""
+    pts = sorted({(int(x), int(y)) for x, y in np.asarray(points).tolist()})  # by x, then y
     if len(pts) < 3:
         return 0.0
-    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
 
     def half(seq):
         h: list = []
@@ -179,9 +179,9 @@ def _hull_area(points: np.ndarray) -> float:
             h.append(p)
         return h
 
-    hull = np.array(half(pts)[:-1] + half(pts[::-1])[:-1])
-    x, y = hull[:, 0], hull[:, 1]
-    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    hull = half(pts)[:-1] + half(pts[::-1])[:-1]
+    twice = sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(hull, hull[1:] + hull[:1], strict=True))
+    return 0.5 * abs(twice)
 
 
 def shape_descriptor(mask: np.ndarray) -> np.ndarray:
@@ -205,9 +205,10 @@ def shape_descriptor(mask: np.ndarray) -> np.ndarray:
     major, minor = 2 * np.sqrt(max(tr / 2 + disc, 0.0)), 2 * np.sqrt(max(tr / 2 - disc, 0.0))
     area = len(xs) / (C * C)
     # convexity: pixel area over the convex-hull area of the pixels' corners (1 for a rectangle)
-    rows = np.unique(ys)  # the hull only needs each row's leftmost and rightmost pixel corners
-    left = np.array([xs[ys == r].min() for r in rows])
-    right = np.array([xs[ys == r].max() + 1 for r in rows])
+    # the hull only needs each row's leftmost and rightmost pixel corners (np.nonzero runs row by row, columns rising)
+    rows, first = np.unique(ys, return_index=True)
+    left = xs[first]
+    right = xs[np.r_[first[1:], len(xs)] - 1] + 1
     corners = np.concatenate([np.stack([left, rows], 1), np.stack([left, rows + 1], 1),
                               np.stack([right, rows], 1), np.stack([right, rows + 1], 1)])
     convexity = len(xs) / max(_hull_area(corners), 1.0)
@@ -232,12 +233,12 @@ FLAGS = ("valid", "visible", "robot", "named")
 
 
 # ---- the episode-level object -------------------------------------------------------------------
-def _check_obs(cfg: Config, obs: dict) -> None:
+def _check_obs(cfg: Config, obs: dict, need_seg: bool = True) -> None:
     C = cfg.camera_size
     for key in ("agentview_rgb", "seg", "seg_names", "object_poses", "state"):
-        if key not in obs:
+        if key not in obs and (need_seg or key != "seg"):
             raise ValueError(f"perception: observation lacks key '{key}'")
-    rgb, seg = np.asarray(obs["agentview_rgb"]), np.asarray(obs["seg"])
+    rgb, seg = np.asarray(obs["agentview_rgb"]), np.asarray(obs.get("seg", np.zeros((C, C), np.int32)))
     if rgb.shape != (C, C, 3):
         raise ValueError(f"perception: 'agentview_rgb' has shape {rgb.shape}, expected ({C}, {C}, 3) "
                          f"(cfg.camera_size={C})")
@@ -368,23 +369,27 @@ class EpisodePerception:
 
     # ---- every frame ----------------------------------------------------------------------------
     def frames(self, obs_list: list[dict]) -> dict[str, torch.Tensor]:
-        """Batched `frame` over N observations: every value gets a leading N axis."""
+        """Batched `frame` over N observations: every value gets a leading N axis.
+
+        Without slots (`cfg.use_slots` False: the holistic baseline reads the VQ codes, not the slot rows) an
+        observation may come without 'seg' (the evaluation renders none after the first frame): its masks, and so
+        its shape descriptors, pooled features and visibility, are then all zeros."""
         if not self.slot_names:
             raise RuntimeError("EpisodePerception: call reset(obs, suite, task_id) first")
         cfg = self.cfg
         S, C = cfg.n_slots, cfg.camera_size
         for obs in obs_list:
-            _check_obs(cfg, obs)
+            _check_obs(cfg, obs, need_seg=cfg.use_slots)
         N = len(obs_list)
         masks = np.zeros((N, S, C, C), dtype=bool)
         pose = np.zeros((N, S, cfg.pose_dim), dtype=np.float32)
         shape = np.zeros((N, S, cfg.shape_dim), dtype=np.float32)
         camera = cfg.pose_source == "camera"
         for i, obs in enumerate(obs_list):
-            seg = np.asarray(obs["seg"])
-            ids = {n: k for k, n in enumerate(obs["seg_names"])}
+            seg = np.asarray(obs["seg"]) if "seg" in obs else None
+            ids = {n: k for k, n in enumerate(obs["seg_names"])} if seg is not None else {}
             robot_ids = [k for n, k in ids.items() if is_robot(n)]
-            masks[i, 0] = np.isin(seg, robot_ids)
+            masks[i, 0] = np.isin(seg, robot_ids) if seg is not None else False
             st = np.asarray(obs["state"], dtype=np.float64)
             pose[i, 0] = pose9(st[:3], axisangle_to_matrix(st[3:6]), self.surface_z)
             if camera:

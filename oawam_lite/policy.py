@@ -118,6 +118,13 @@ class OAWAMPolicy:
         self.instruction_override = text[:k] + new + text[k + len(old):]
         return "instruction"
 
+    @property
+    def reads_masks(self) -> bool:
+        """Does the model read instance masks after the first frame? Only through its slot rows: the holistic
+        baseline (`cfg.use_slots` False) reads the images' VQ codes, so its evaluation renders no segmentation
+        after the first frame (`evaluate.run_episode`)."""
+        return bool(self.cfg.use_slots)
+
     def needs_frame(self, step: int) -> bool:
         """Will the observation after `step` steps be one of the T frames of a model query? (Queries happen at
         steps 0, replan, 2 replan, ...; each reads the frames step-T+1..step.) The env renders only those."""

@@ -333,3 +333,55 @@ def test_eval_plan_counts_what_is_left_and_skips_missing_checkpoints(debug_check
     assert sorted((r["kind"], r["axis"]) for r in some) == [("rollout", "robot"), ("swap", "none")]
     with pytest.raises(ValueError, match="unknown axes \\['cam'\\]"):
         run_plan("full", results=res, checkpoints=debug_checkpoint.parent, preset="debug", dry_run=True, axes=("cam",))
+
+
+@pytest.mark.sim
+def test_holistic_episode_is_the_same_without_the_segmentation(tmp_path, monkeypatch):
+    """The holistic baseline reads no masks after its first frame, so its evaluation renders none; its actions
+    (random weights, so any read of the slot rows would show) are the same to the bit as with every mask."""
+    from safetensors.torch import save_file
+
+    from oawam_lite import checkpoint as ckpt
+    from oawam_lite import evaluate as ev
+    from oawam_lite.config import get_config, variant
+    from oawam_lite.model import OAWAM
+    from oawam_lite.policy import OAWAMPolicy, load_policy
+    from oawam_lite.sim.env import LiberoEnv
+    from oawam_lite.vq import LiteVQ
+
+    torch.manual_seed(1)
+    cfg = variant(get_config("debug"), "holistic")
+    stats = {"action_p01": [-0.5] * 6, "action_p99": [0.5] * 6, "state_p01": [-1.0] * 7, "state_p99": [1.0] * 7}
+    folder = ckpt.save(tmp_path / "debug_holistic_stage2", OAWAM(cfg).state_dict(),
+                       dict(preset="debug", variant="holistic", stage=2, step=0, data_stats=stats))
+    save_file(LiteVQ(cfg).state_dict(), str(tmp_path / "vq_debug.safetensors"))
+    policy = load_policy(folder)
+    assert not policy.reads_masks
+    seg_read = []  # per rendered frame: did it carry a segmentation?
+    render_now = ev._render_now
+
+    def spy(env, masks=True):
+        obs = render_now(env, masks=masks)
+        seg_read.append("seg" in obs)
+        return obs
+
+    monkeypatch.setattr(ev, "_render_now", spy)
+    runs = []
+    with LiberoEnv("libero_object", 0, get_config("debug"), wrist=False) as env:
+        for reads in (False, True):
+            monkeypatch.setattr(OAWAMPolicy, "reads_masks", property(lambda self, r=reads: r))
+            seg_read.clear()
+            out = ev.run_episode(env, policy, "libero_object", 0, init_state=0, seed=0, max_steps=40, track_ee=True)
+            runs.append((out, list(seg_read)))
+    (quiet, seen_q), (full, seen_f) = runs
+    assert seen_q[0] and not any(seen_q[1:]) and len(seen_q) > 4  # the first frame only (perception's reset)
+    assert all(seen_f) and len(seen_f) == len(seen_q)
+    assert quiet["steps"] == full["steps"] == 40
+    assert np.array_equal(quiet["ee"], full["ee"])  # every step's end-effector position, to the bit
+    # a slot model reads the masks: its perception refuses a frame without them rather than read it as empty
+    from oawam_lite.perception import EpisodePerception
+
+    slots = EpisodePerception(get_config("debug"), policy.perception.vq, policy.perception.labels)
+    slots.reset(full["obs0"], "libero_object", 0)
+    with pytest.raises(ValueError, match="lacks key 'seg'"):
+        slots.frames([{k: v for k, v in full["obs0"].items() if k != "seg"}])

@@ -693,7 +693,9 @@ class LiberoEnv:
             obs["agentview_rgb"] = np.ascontiguousarray(raw_obs[f"{AGENTVIEW}_image"][::-1])
             if self.wrist:
                 obs["eye_in_hand_rgb"] = np.ascontiguousarray(raw_obs[f"{WRIST}_image"][::-1])
-            obs["seg"] = np.ascontiguousarray(raw_obs[f"{AGENTVIEW}_segmentation_instance"][::-1, :, 0]).astype(np.int32)
+            seg = raw_obs.get(f"{AGENTVIEW}_segmentation_instance")  # absent while its observable is off
+            if seg is not None:
+                obs["seg"] = np.ascontiguousarray(seg[::-1, :, 0]).astype(np.int32)
             if self.depth:
                 obs["agentview_depth"] = self.metric_depth(raw_obs[f"{AGENTVIEW}_depth"])
                 obs["agentview_intrinsics"] = self.intrinsics()

@@ -64,11 +64,13 @@ def _timed(obj, name: str, acc: dict, key: str, record: list | None = None):
 
 def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mesh_grid_mm: int | None = None,
                     view_culling: bool = True, repeat: int = 1,
-                    still_layers: bool = True) -> tuple[float, float, np.ndarray]:
+                    still_layers: bool = True, all_masks: bool = False) -> tuple[float, float, np.ndarray]:
     """Profile one episode (printed); returns (episode wall, the same actions' physics alone) in seconds and
     the episode's actions.
     `view_culling=False` draws every geom in every render (`LiberoEnv.view_culling`; the same pixels);
     `still_layers=False` draws every frame whole (`LiberoEnv.still_layers`; the same pixels).
+    `all_masks=True` renders the segmentation on every frame a query reads, also for a policy that reads no
+    masks after its first frame (`OAWAMPolicy.reads_masks` False: the holistic baseline; the same actions).
     `repeat`: the episode and its physics replay each run that many times, each in a fresh env, and the fastest
     of each counts (this host is shared: the minimum is the least disturbed run); the profile is the fastest run's."""
     import torch
@@ -79,6 +81,9 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
 
     torch.set_num_threads(1)
     policy = load_policy(checkpoint)
+    reads_masks = policy.reads_masks
+    if all_masks:
+        policy.reads_masks = True
     seed = ev.episode_seed(0, suite, task, "none", 0, init_state)
     acc: dict[str, float] = {}
     actions: list[np.ndarray] = []
@@ -106,6 +111,7 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
                 env.close()
     finally:
         ev._render_now = render
+        policy.reads_masks = reads_masks
     wall, acc, r, cull, actions, layers = min(runs, key=lambda x: x[0])
     if len({x[2]["steps"] for x in runs}) > 1:
         print(f"  note: the repetitions ran {[x[2]['steps'] for x in runs]} steps (each in a fresh env)")
@@ -134,8 +140,11 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
               f"({100 * cull['culled'] / max(cull['triangles'], 1):.1f}%) over {cull['renders']} renders"
               if view_culling else "view culling off: every geom drawn")
     culled += (f"; still layers on: {layers['layered']} of {layers['reads']} renders drew only the moving geoms, "
-               f"the still layer drawn {layers['still_draws']} times, {layers['whole']} drawn whole"
+               f"the still layer drawn {layers['still_draws']} times ({layers['redraw_moved']} as a geom of it moved, "
+               f"{layers['redraw_absorb']} to take geoms at rest back), {layers['whole']} drawn whole"
                if still_layers else "; still layers off: every frame drawn whole")
+    culled += ("" if reads_masks else "; segmentation " + ("on every frame read (--all-masks)" if all_masks else
+                                                             "on the first frame only (the policy reads no masks)"))
     print(f"{suite} task {task} init state {init_state}: {r['steps']} steps, success {r['success']}, "
           f"checkpoint {checkpoint}, {grid}; {culled}")
     for k, v in acc.items():
@@ -162,6 +171,9 @@ def main() -> None:
                     help="--episode: run the episode and its physics replay K times each and keep the fastest")
     ap.add_argument("--no-still-layers", action="store_true",
                     help="also profile the same episode with every frame drawn whole (LiberoEnv.still_layers off)")
+    ap.add_argument("--all-masks", action="store_true",
+                    help="also profile the same episode with the segmentation rendered on every frame a query reads "
+                         "(for a policy that reads no masks after its first frame: the holistic baseline)")
     ap.add_argument("--no-view-culling", action="store_true",
                     help="also profile the same episode with every geom drawn (LiberoEnv.view_culling off)")
     a, _ = ap.parse_known_args()  # `oawam bench env` passes its own argv through
@@ -170,6 +182,8 @@ def main() -> None:
         rows = [("LIBERO's meshes", *episode_profile(**prof))]
         if a.no_still_layers:  # the same pixels, so the same actions: the cost of drawing the still geoms each frame
             rows.append(("LIBERO's meshes, whole frames", *episode_profile(**prof, still_layers=False)))
+        if a.all_masks:  # the same images, so the same actions: the cost of masks the policy does not read
+            rows.append(("LIBERO's meshes, all masks", *episode_profile(**prof, all_masks=True)))
         if a.no_view_culling:  # the same pixels, so the same actions: the cost of drawing what is out of view
             rows.append(("LIBERO's meshes, no culling", *episode_profile(**prof, view_culling=False)))
         if a.mesh_grid:

@@ -50,6 +50,10 @@ class OAWAMPolicy:
         self.euler_steps = int(euler_steps or cfg.euler_steps)
         self.noise_scale = float(cfg.flow_noise)  # the action head's A^0 ~ N(0, noise_scale^2 I) (the config's flow_noise: 1 = the paper's, 0 in the lite preset)
         self.variant = variant
+        # does the model read instance masks after the first frame? Only through its slot rows: the holistic
+        # baseline (cfg.use_slots False) reads the images' VQ codes, so its evaluation renders no segmentation
+        # after the first frame (evaluate.run_episode; perception's reset reads the scene from the first)
+        self.reads_masks = bool(cfg.use_slots)
         self.generator = torch.Generator().manual_seed(0)
         self._episode = False
 
@@ -117,13 +121,6 @@ class OAWAMPolicy:
         k = text.lower().index(old.lower())
         self.instruction_override = text[:k] + new + text[k + len(old):]
         return "instruction"
-
-    @property
-    def reads_masks(self) -> bool:
-        """Does the model read instance masks after the first frame? Only through its slot rows: the holistic
-        baseline (`cfg.use_slots` False) reads the images' VQ codes, so its evaluation renders no segmentation
-        after the first frame (`evaluate.run_episode`)."""
-        return bool(self.cfg.use_slots)
 
     def needs_frame(self, step: int) -> bool:
         """Will the observation after `step` steps be one of the T frames of a model query? (Queries happen at

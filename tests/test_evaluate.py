@@ -345,7 +345,7 @@ def test_holistic_episode_is_the_same_without_the_segmentation(tmp_path, monkeyp
     from oawam_lite import evaluate as ev
     from oawam_lite.config import get_config, variant
     from oawam_lite.model import OAWAM
-    from oawam_lite.policy import OAWAMPolicy, load_policy
+    from oawam_lite.policy import load_policy
     from oawam_lite.sim.env import LiberoEnv
     from oawam_lite.vq import LiteVQ
 
@@ -369,7 +369,7 @@ def test_holistic_episode_is_the_same_without_the_segmentation(tmp_path, monkeyp
     runs = []
     with LiberoEnv("libero_object", 0, get_config("debug"), wrist=False) as env:
         for reads in (False, True):
-            monkeypatch.setattr(OAWAMPolicy, "reads_masks", property(lambda self, r=reads: r))
+            policy.reads_masks = reads
             seg_read.clear()
             out = ev.run_episode(env, policy, "libero_object", 0, init_state=0, seed=0, max_steps=40, track_ee=True)
             runs.append((out, list(seg_read)))

@@ -312,8 +312,9 @@ def layer_still_geoms(env) -> dict | None:
     layer is drawn again when one of them moves). The composite is a full render because, with shadows, reflections and
     anti-aliasing off and nothing transparent, a pixel of a full render is the nearest fragment of any geom:
     where the two layers' depths tie on different pixels, or any precondition does not hold, the frame is drawn
-    whole instead. Returns its live state {on, reads, layered, still_draws, whole}; None where the env has no
-    offscreen context or no hidden geom group."""
+    whole instead. Returns its live state {on, reads, layered, still_draws (redraw_moved of them because a geom of
+    the layer moved, redraw_absorb to take geoms at rest back), whole}; None where the env has no offscreen context
+    or no hidden geom group."""
     import mujoco
 
     sim = env.sim
@@ -327,7 +328,7 @@ def layer_still_geoms(env) -> dict | None:
         return None
     m, d = sim.model._model, sim.data._data
     layers: dict = {}  # (camera, segmentation, width, height) -> moving mask, poses drawn, key, image, depth
-    stats = dict(on=True, reads=0, layered=0, still_draws=0, whole=0, layers=layers)
+    stats = dict(on=True, reads=0, layered=0, still_draws=0, redraw_moved=0, redraw_absorb=0, whole=0, layers=layers)
     render, read = ctx.render, ctx.read_pixels
     pending: list = []
 
@@ -382,10 +383,12 @@ def layer_still_geoms(env) -> dict | None:
         if not redraw:  # a geom of the layer moved from where it was drawn, or a site the layer holds did
             redraw = bool(np.any(lay["still"] & np.any(np.abs(pose - lay["pose"]) > STILL_TOL, axis=1)))
             redraw |= lay["sites"] is not None and bool(np.any(np.abs(site_pose - lay["sites"]) > STILL_TOL))
+            stats["redraw_moved"] += redraw
         if not redraw:  # geoms drawn as moving that have come to rest: take them back into the layer
             spare = shown & ~lay["still"] & ~moving
             tris = np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH, m.mesh_facenum[np.maximum(m.geom_dataid, 0)], 0)
             redraw = int(tris[spare].sum()) > ABSORB_TRIANGLES
+            stats["redraw_absorb"] += redraw
         if redraw:
             lay["still"], lay["pose"] = shown & ~moving, pose
             with_sites = not moving.any()  # else the sites are drawn with the moving geoms

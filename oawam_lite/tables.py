@@ -841,6 +841,70 @@ def table_attribution(ro: pd.DataFrame, ro_np: pd.DataFrame, results: Path) -> s
     return "\n".join(lines) + "\n"
 
 
+ROLES4_SETTING = "roles_from=instruction"  # the switch scripts/roles4.sh trains lite4 V0 with
+
+
+def _v0_rows_of(df: pd.DataFrame, inputs: str) -> pd.DataFrame:
+    """The in-distribution V0 rows of `df` whose checkpoint was trained with perception setting `inputs`."""
+    if not len(df):
+        return df
+    d = df[(df["variant"].astype(str) == "V0") & (df["axis"].astype(str) == "none")]
+    ck = d["checkpoint"].astype(str)
+    return d[ck.map({c: perception_setting(c) for c in ck.unique()}) == inputs]
+
+
+def table_roles_four_suites(ro4: pd.DataFrame, ro4_np: pd.DataFrame, results: Path) -> str:
+    """Issue 13's roles_from switch where it changes anything: lite4 V0 with the BDDL's target / reference roles
+    (`ro4`: the FOUR_SUITE_FOLDER's rows) against lite4 V0 trained and evaluated with roles from the instruction
+    parse alone (`ro4_np`: its NONPRIV_FOLDER's rows, `bash scripts/roles4.sh`), on the episodes both ran. The
+    tasks whose training demos the switch changes are read from the folder's `inputs.csv` (`oawam same-inputs
+    --preset lite4 --set roles_from=instruction --demos-only`); on the others both models read the same inputs,
+    so what differs there is the retrained model alone."""
+    folder = Path(results) / FOUR_SUITE_FOLDER
+    lines = ["# roles_from on the four suites (kit): roles from the BDDL goal against the instruction alone", "",
+             "The kit's slots get their target / reference roles from the BDDL goal (`roles_from=bddl`); a real "
+             "system would read them from the instruction (`roles_from=instruction`, the instruction parse of "
+             "`oawam_lite/language.py`). On libero_object the two agree on every task; on the four suites they "
+             "differ on a few tasks, so lite4 V0 is trained and evaluated again with the switch (the same recipe) "
+             "and compared with lite4 V0 on the same episodes. Success % [95% Wilson interval] n; the difference "
+             "in points (BDDL - instruction) with Newcombe's 95% interval and the exact McNemar test on the "
+             "episodes both ran.", ""]
+    a, b = _v0_rows_of(ro4, _PRIVILEGED), _v0_rows_of(ro4_np, ROLES4_SETTING)
+    if not len(b):
+        lines += [_missing(f"rows of lite4 V0 trained with {ROLES4_SETTING}", folder / NONPRIV_FOLDER,
+                           "bash scripts/roles4.sh"), ""]
+        return "\n".join(lines) + "\n"
+    keys = ["suite", "task", "init_state"]
+    both = a[keys].drop_duplicates().merge(b[keys].drop_duplicates())
+    a, b = a.merge(both, on=keys), b.merge(both, on=keys)
+    changed: set[tuple[str, int]] = set()
+    path = folder / "inputs.csv"
+    if path.exists():
+        inp = pd.read_csv(path, keep_default_na=False)
+        inp = inp[(inp["setting"] == ROLES4_SETTING) & (inp["where"] == "demo") & (inp["differs"] != "")]
+        changed = {(str(s), int(t)) for s, t in zip(inp["suite"], inp["task"], strict=True)}
+    else:
+        lines += [f"_No `{path}`: the tasks whose inputs the switch changes are not known, so only the pooled row "
+                  "is shown._", ""]
+    is_changed = [(str(s), int(t)) in changed for s, t in zip(b["suite"], b["task"], strict=True)]
+    is_changed_a = [(str(s), int(t)) in changed for s, t in zip(a["suite"], a["task"], strict=True)]
+    groups = [(f"{s} task {t}", a[(a["suite"] == s) & (a["task"] == t)], b[(b["suite"] == s) & (b["task"] == t)])
+              for s, t in sorted(changed)]
+    if changed:
+        groups.append(("the tasks the switch changes, pooled", a[is_changed_a], b[is_changed]))
+        groups.append(("the other tasks (the same inputs: only the retrained model differs)",
+                       a[[not c for c in is_changed_a]], b[[not c for c in is_changed]]))
+    groups.append(("all episodes both ran", a, b))
+    lines += [markdown_table(pd.DataFrame([{"episodes": name, "BDDL roles (lite4 V0)": str(rate_of(x)) if len(x) else "not run",
+                                            f"{ROLES4_SETTING} (lite4 V0, retrained)": str(rate_of(y)) if len(y) else "not run",
+                                            "BDDL - instruction": _gain(x, y)}
+                                           for name, x, y in groups])), ""]
+    srcs = sorted(set(a.get("source_file", [])) | {f"{NONPRIV_FOLDER}/{f}" for f in b.get("source_file", [])})
+    lines += [f"Sources: {len(a) + len(b)} rows of {', '.join(f'`{n}`' for n in srcs)} under `{folder}`; "
+              f"checkpoints {', '.join(f'`{c}`' for c in sorted(set(a['checkpoint']) | set(b['checkpoint'])))}.", ""]
+    return "\n".join(lines) + "\n"
+
+
 # ---- the entry point ------------------------------------------------------------------------------------------------
 def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("reports/lite")) -> list[tuple[str, str]]:
     """Write every kit table (markdown) and plot (PNG) into `out_dir`; return [(title, path relative to out_dir)].
@@ -877,6 +941,9 @@ def write_tables(results: Path = Path("data/results"), out_dir: Path = Path("rep
     ro_np = load_results(results / NONPRIV_FOLDER)["rollouts"][0]
     put("attribution.md", "Attribution: OA constraint vs privileged inputs",
         table_attribution(ro, ro_np, results))
+    ro4_np = load_results(results / FOUR_SUITE_FOLDER / NONPRIV_FOLDER)["rollouts"][0]
+    put("roles_four_suites.md", "roles_from on the four suites: BDDL roles against the instruction's (lite4 V0)",
+        table_roles_four_suites(ro4, ro4_np, results))
     if len(ro):  # the per-episode rows, for anyone who wants to recompute a number
         ro.drop(columns=["source_file"]).to_csv(out_dir / "tables" / "rollouts_all.csv", index=False)
         out.append(("All rollout rows used above (CSV)", "tables/rollouts_all.csv"))

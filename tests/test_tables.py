@@ -175,7 +175,7 @@ def test_missing_csvs_say_so(tmp_path):
     out = tmp_path / "report"
     items = write_tables(tmp_path / "no_results_here", out)
     for name in ("table1_libero.md", "table2_perturbations.md", "a1_oa_factorial.md", "a2_swap_binding.md",
-                 "a4_compose_loss.md", "diagnostics.md", "latency.md", "attribution.md"):
+                 "a4_compose_loss.md", "diagnostics.md", "latency.md", "attribution.md", "roles_four_suites.md"):
         text = (out / "tables" / name).read_text()
         assert "No kit numbers yet" in text, name
         assert "kit, measured" not in text, name  # no kit row was made up
@@ -630,3 +630,52 @@ def test_attribution_without_rows_says_what_to_run(tmp_path):
     empty = load_results(tmp_path)["rollouts"][0]
     text = table_attribution(empty, empty, tmp_path)
     assert "No kit numbers yet" in text and "| V0 |" not in text
+
+
+def _goal_rows(ck, task, k, inits):
+    """libero_goal rows of lite4 V0 `ck` on `task`, init states `inits`, the first k of them solved."""
+    return [dict(checkpoint=ck, variant="V0", suite="libero_goal", task=task, axis="none", level=0, seed=0, episode=i,
+                 success=j < k, steps=150 if j < k else 300, preset="lite4", init_state=i, target_lost=False,
+                 target_attn=0.5, wall_s=1.0, weights_sha256="0" * 64) for j, i in enumerate(inits)]
+
+
+def test_roles_four_suites_compares_the_same_episodes_and_splits_the_changed_tasks(tmp_path):
+    from oawam_lite.results import FOUR_SUITE_FOLDER, NONPRIV_FOLDER
+    from oawam_lite.same_inputs import COLUMNS
+    from oawam_lite.tables import ROLES4_SETTING, table_roles_four_suites
+
+    cks = tmp_path / "ck"
+    bddl = _ck(cks, "V0_bddl", roles_from="bddl")
+    instr = _ck(cks, "V0_instr", roles_from="instruction")
+    res = tmp_path / "results"
+    four = res / FOUR_SUITE_FOLDER
+    append_rows(four / "eval_V0_libero_goal.csv",
+                _goal_rows(bddl, 3, 10, range(10)) + _goal_rows(bddl, 4, 5, range(10)), COLS)
+    # the retrained model: task 3 (roles changed) 2 of 10, task 4 (unchanged) 5 of 10, and one episode the BDDL
+    # model never ran (init 10, solved), which the comparison must leave out
+    append_rows(four / NONPRIV_FOLDER / "eval_V0_roles_from-instruction_libero_goal.csv",
+                _goal_rows(instr, 3, 2, range(10)) + _goal_rows(instr, 4, 5, range(10))
+                + _goal_rows(instr, 4, 1, [10]), COLS)
+    rows = [dict(setting=ROLES4_SETTING, against="privileged", where="demo", suite="libero_goal", task=t, axis="none",
+                 level=0, episode=f"d{t}", differs="slot_names" if t == 3 else "", unseen="", warning="")
+            for t in (3, 4)]
+    pd.DataFrame(rows, columns=COLUMNS).to_csv(four / "inputs.csv", index=False)
+
+    ro4, _ = load_results(four)["rollouts"]
+    assert set(ro4["checkpoint"]) == {bddl}  # Table 1's rows never take the retrained model's
+    ro4_np, _ = load_results(four / NONPRIV_FOLDER)["rollouts"]
+    text = table_roles_four_suites(ro4, ro4_np, res)
+    assert f"| libero_goal task 3 | {Rate(10, 10)} | {Rate(2, 10)} | +80.0" in text
+    assert "paired on 10: 8 vs 0" in text
+    assert f"| the tasks the switch changes, pooled | {Rate(10, 10)} | {Rate(2, 10)} |" in text
+    assert f"| the other tasks (the same inputs: only the retrained model differs) | {Rate(5, 10)} | {Rate(5, 10)} | +0.0" in text
+    assert f"| all episodes both ran | {Rate(15, 20)} | {Rate(7, 20)} |" in text  # init 10 left out
+    assert "libero_goal task 4 |" not in text  # an unchanged task has no row of its own
+
+
+def test_roles_four_suites_without_the_retrained_rows_says_what_to_run(tmp_path):
+    from oawam_lite.tables import table_roles_four_suites
+
+    empty = load_results(tmp_path)["rollouts"][0]
+    text = table_roles_four_suites(empty, empty, tmp_path)
+    assert "No kit numbers yet" in text and "bash scripts/roles4.sh" in text and "| all episodes" not in text

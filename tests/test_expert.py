@@ -309,8 +309,11 @@ def test_expert_table_resumes_whole_task_kinds_and_renders_the_doc_block(tmp_pat
 
     def episode(env, seed=None, init_state=None):
         calls.append((env.task_name, seed, init_state))
-        ok = init_state != 1  # fixed init state 1 fails, every sampled seed succeeds
-        return dict(success=ok, steps=100, reason="" if ok else "could not lift plate_1")
+        task0 = env.task_name == sim_env.task_names("libero_goal")[0]
+        ok = task0 or init_state != 1  # task 5's fixed init state 1 fails, every other episode succeeds
+        # task 0's fixed init state 2 succeeds, but past libero_goal's 300-step evaluation horizon
+        steps = 350 if task0 and init_state == 2 else 100
+        return dict(success=ok, steps=steps, reason="" if ok else "could not lift plate_1")
 
     out = tmp_path / "expert.csv"
     cfg = get_config("lite")
@@ -335,6 +338,11 @@ def test_expert_table_resumes_whole_task_kinds_and_renders_the_doc_block(tmp_pat
     md = E.success_markdown(df2)
     row5 = next(line for line in md.splitlines() if "| 5 |" in line)
     assert "| 3/3 (100%) | 2/3 (67%) |" in row5 and "**not solved**" in row5 and "could not lift plate_1 x1" in row5
+    assert "| 5/6 (83%) in 300 | **not solved** |" in row5
+    row0 = next(line for line in md.splitlines() if "| 0 |" in line)
+    # solved on both kinds, but the success at 350 steps is past the horizon: 5 of 6 in time, named below the table
+    assert "| 3/3 (100%) | 3/3 (100%) |" in row0 and "| 5/6 (83%) in 300 | solved |" in row0
+    assert "within the suite's evaluation horizon" in md and "libero_goal 0 (5/6)." in md
     assert md.rstrip().endswith(f"Solved (>= 90% on both kinds): {md.count('| solved |')} of the "
                                 f"{md.count('| libero_goal |')} tasks in the table.")
     doc = tmp_path / "doc.md"

@@ -1724,20 +1724,24 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
 
 def success_markdown(df, solved_at: float = 0.9) -> str:
     """The expert table of docs/simulator.md from `success_table`'s rows: per task the successes on sampled and on
-    fixed initial states (k/n, %), mean steps, whether both reach `solved_at`, and the failure reasons seen (the
-    phase names only, counted), in the order of config.SUITES and task ids; a last line counts the tasks solved."""
+    fixed initial states (k/n, %), mean steps, the successes that end within the suite's evaluation horizon
+    (config.SUITE_MAX_STEPS: the steps LIBERO's protocol gives a policy; a demonstration longer than it teaches a
+    policy an episode it cannot finish in time), whether both kinds reach `solved_at`, and the failure reasons seen
+    (the phase names only, counted), in the order of config.SUITES and task ids; the last lines count the tasks
+    solved within the horizon and solved at all."""
     import pandas as pd
 
-    from ..config import SUITES
+    from ..config import SUITE_MAX_STEPS, SUITES
 
     df = df.copy()
     df["kind"] = _init_kind(df)
     rank = {s: i for i, s in enumerate(SUITES)}
     df = df.assign(_rank=df["suite"].map(lambda s: rank.get(s, len(rank)))).sort_values(["_rank", "task_id"],
                                                                                          kind="stable")
-    lines = ["| suite | id | task | sampled | fixed | mean steps | status | failure reasons |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| suite | id | task | sampled | fixed | mean steps | solved within the eval horizon | status | "
+             "failure reasons |", "|---|---|---|---|---|---|---|---|---|"]
     n_ok = n_all = 0
+    late: list[str] = []  # tasks solved, but at < solved_at within the horizon
     for (suite, tid), g in df.groupby(["suite", "task_id"], sort=False):
         cells, ok = {}, True
         for kind in ("sampled", "fixed"):
@@ -1751,9 +1755,20 @@ def success_markdown(df, solved_at: float = 0.9) -> str:
         why = "; ".join(f"{k} x{v}" for k, v in reasons.value_counts().items()) if len(reasons) else ""
         status = "solved" if ok else "**not solved**"
         n_ok, n_all = n_ok + ok, n_all + 1
+        horizon = SUITE_MAX_STEPS.get(suite)
+        if horizon is None:
+            in_time = "no horizon"
+        else:
+            k = int(((g["success"] == 1) & (g["steps"] <= horizon)).sum())
+            in_time = f"{k}/{len(g)} ({100 * k / len(g):.0f}%) in {horizon}"
+            if ok and k / len(g) < solved_at:
+                late.append(f"{suite} {int(tid)} ({k}/{len(g)})")
         lines.append(f"| {suite} | {int(tid)} | {str(g['task'].iloc[0]).replace('_', ' ')} | {cells['sampled']} | "
-                     f"{cells['fixed']} | {g['steps'].mean():.0f} | {status} | {why} |")
-    lines += ["", f"Solved (>= {solved_at:.0%} on both kinds): {n_ok} of the {n_all} tasks in the table."]
+                     f"{cells['fixed']} | {g['steps'].mean():.0f} | {in_time} | {status} | {why} |")
+    lines += ["", f"Solved but under {solved_at:.0%} within the suite's evaluation horizon (both kinds together; "
+              "the steps counted as the expert counts them, up to 5 after the success): "
+              + (", ".join(late) if late else "none") + ".",
+              "", f"Solved (>= {solved_at:.0%} on both kinds): {n_ok} of the {n_all} tasks in the table."]
     return "\n".join(lines) + "\n"
 
 

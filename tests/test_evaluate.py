@@ -88,6 +88,8 @@ def test_episode_seed_depends_only_on_identity():
 @pytest.fixture(scope="module")
 def debug_checkpoint(tmp_path_factory):
     """A debug-preset checkpoint (random weights: this tests the machinery, not the policy) and its VQ."""
+    import dataclasses
+
     from safetensors.torch import save_file
 
     from oawam_lite import checkpoint as ckpt
@@ -100,7 +102,8 @@ def debug_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpts")
     stats = {"action_p01": [-0.5] * 6, "action_p99": [0.5] * 6, "state_p01": [-1.0] * 7, "state_p99": [1.0] * 7}
     folder = ckpt.save(root / "debug_V0_stage2", OAWAM(cfg).state_dict(),
-                       dict(preset="debug", variant="V0", stage=2, step=0, data_stats=stats))
+                       dict(preset="debug", variant="V0", stage=2, step=0, data_stats=stats,
+                            config=dataclasses.asdict(cfg)))  # as training records it
     save_file(LiteVQ(cfg).state_dict(), str(root / "vq_debug.safetensors"))
     return folder
 

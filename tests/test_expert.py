@@ -335,6 +335,12 @@ def test_expert_table_resumes_whole_task_kinds_and_renders_the_doc_block(tmp_pat
     df3 = E.success_table(cfg, ["libero_goal"], 3, tasks=[0], out_csv=out, kinds=["sampled", "fixed"],
                           resume=True, episode_fn=episode)
     assert calls == [] and len(df3) == 11 and len(pd.read_csv(out)) == 11
+    # a resume with nothing left to run leaves the file as it is, byte for byte (its row order too)
+    pd.read_csv(out).iloc[::-1].to_csv(out, index=False)
+    before = out.read_bytes()
+    E.success_table(cfg, ["libero_goal"], 3, tasks=[0], out_csv=out, kinds=["sampled", "fixed"], resume=True,
+                    episode_fn=episode)
+    assert calls == [] and out.read_bytes() == before
     md = E.success_markdown(df2)
     row5 = next(line for line in md.splitlines() if "| 5 |" in line)
     assert "| 3/3 (100%) | 2/3 (67%) |" in row5 and "**not solved**" in row5 and "could not lift plate_1 x1" in row5

@@ -1674,6 +1674,7 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
     episode_fn = episode_fn or run_episode
     rows: list[dict] = []
     done: set[tuple] = set()
+    ran, n_old = False, None  # whether an episode ran; the rows the file had (a resume that runs nothing keeps it)
     ids_of = {su: list(tasks) if tasks is not None else list(range(len(task_names(su)))) for su in suites}
     covered = {(su, int(t), k) for su, ids in ids_of.items() for t in ids for k in kinds}
     if resume and out_csv is not None and Path(out_csv).is_file():
@@ -1683,6 +1684,7 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
             raise ValueError(f"{out_csv}: not an expert table (columns {sorted(need - set(old.columns))} missing); "
                              "move it away or name another --out")
         old["kind"] = _init_kind(old)
+        n_old = len(old)
         for (su, tid, kind), g in old.groupby(["suite", "task_id", "kind"]):
             want = set(range(n_seeds)) if kind == "fixed" else set(range(seed0, seed0 + n_seeds))
             have = set(g["init_state"] if kind == "fixed" else g["seed"])
@@ -1699,6 +1701,7 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
                 print(f"{suite:15s} {tid:2d} kept from {out_csv} ({', '.join(kinds)})", flush=True)
                 continue
             env = LiberoEnv(suite, tid, cfg, cameras=False)
+            ran = True
             try:
                 for kind in todo:
                     t0, sub = time.time(), []
@@ -1718,7 +1721,8 @@ def success_table(cfg: Config, suites: Sequence[str], n_seeds: int, tasks: Seque
             finally:
                 env.close()
     df = pd.DataFrame(rows)
-    _save(df, out_csv)
+    if ran or n_old != len(rows):  # else every row was kept: the file stays as it is, byte for byte
+        _save(df, out_csv)
     return df
 
 

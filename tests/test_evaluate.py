@@ -342,6 +342,8 @@ def test_eval_plan_counts_what_is_left_and_skips_missing_checkpoints(debug_check
 def test_holistic_episode_is_the_same_without_the_segmentation(tmp_path, monkeypatch):
     """The holistic baseline reads no masks after its first frame, so its evaluation renders none; its actions
     (random weights, so any read of the slot rows would show) are the same to the bit as with every mask."""
+    import dataclasses
+
     from safetensors.torch import save_file
 
     from oawam_lite import checkpoint as ckpt
@@ -356,7 +358,8 @@ def test_holistic_episode_is_the_same_without_the_segmentation(tmp_path, monkeyp
     cfg = variant(get_config("debug"), "holistic")
     stats = {"action_p01": [-0.5] * 6, "action_p99": [0.5] * 6, "state_p01": [-1.0] * 7, "state_p99": [1.0] * 7}
     folder = ckpt.save(tmp_path / "debug_holistic_stage2", OAWAM(cfg).state_dict(),
-                       dict(preset="debug", variant="holistic", stage=2, step=0, data_stats=stats))
+                       dict(preset="debug", variant="holistic", stage=2, step=0, data_stats=stats,
+                            config=dataclasses.asdict(cfg)))
     save_file(LiteVQ(cfg).state_dict(), str(tmp_path / "vq_debug.safetensors"))
     policy = load_policy(folder)
     assert not policy.reads_masks

@@ -64,13 +64,16 @@ def _timed(obj, name: str, acc: dict, key: str, record: list | None = None):
 
 def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mesh_grid_mm: int | None = None,
                     view_culling: bool = True, repeat: int = 1,
-                    still_layers: bool = True, all_masks: bool = False) -> tuple[float, float, np.ndarray]:
+                    still_layers: bool = True, all_masks: bool = False,
+                    seg_from_rgb: bool = True) -> tuple[float, float, np.ndarray]:
     """Profile one episode (printed); returns (episode wall, the same actions' physics alone) in seconds and
     the episode's actions.
     `view_culling=False` draws every geom in every render (`LiberoEnv.view_culling`; the same pixels);
     `still_layers=False` draws every frame whole (`LiberoEnv.still_layers`; the same pixels).
     `all_masks=True` renders the segmentation on every frame a query reads, also for a policy that reads no
     masks after its first frame (`OAWAMPolicy.reads_masks` False: the holistic baseline; the same actions).
+    `seg_from_rgb=False` draws the moving arm again for the masks instead of reading it from the same frame's RGB
+    depth (`sim.env.SPLIT_TRIANGLES`; the same masks).
     `repeat`: the episode and its physics replay each run that many times, each in a fresh env, and the fastest
     of each counts (this host is shared: the minimum is the least disturbed run); the profile is the fastest run's."""
     import torch
@@ -78,6 +81,7 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     from oawam_lite import evaluate as ev
     from oawam_lite.config import SUITE_MAX_STEPS
     from oawam_lite.policy import load_policy
+    from oawam_lite.sim import env as sim_env
 
     torch.set_num_threads(1)
     policy = load_policy(checkpoint)
@@ -88,6 +92,9 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     acc: dict[str, float] = {}
     actions: list[np.ndarray] = []
     runs = []  # (wall, profile, result, cull counts, actions, layer counts) per repetition
+    split = sim_env.SPLIT_TRIANGLES
+    if not seg_from_rgb:
+        sim_env.SPLIT_TRIANGLES = 1 << 62  # no instance is worth splitting off: the arm is drawn for the masks too
     render = _timed(ev, "_render_now", acc, "render (agentview RGB, + segmentation for a slot model, on the T frames a query reads)")
     try:
         _timed(policy.perception, "frames", acc, "perception (VQ tokens, masks, slot features)")
@@ -105,13 +112,14 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
                 t0 = time.perf_counter()
                 r = ev.run_episode(env, policy, suite, task, init_state, seed, SUITE_MAX_STEPS[suite])
                 wall = time.perf_counter() - t0
-                layers = {k: v for k, v in env.layer_stats.items() if isinstance(v, (int, bool))}
+                layers = {k: v for k, v in env.layer_stats.items() if isinstance(v, (int, float, bool))}
                 runs.append((wall, dict(acc), r, dict(env.cull_stats), list(actions), layers))
             finally:
                 env.close()
     finally:
         ev._render_now = render
         policy.reads_masks = reads_masks
+        sim_env.SPLIT_TRIANGLES = split
     wall, acc, r, cull, actions, layers = min(runs, key=lambda x: x[0])
     if len({x[2]["steps"] for x in runs}) > 1:
         print(f"  note: the repetitions ran {[x[2]['steps'] for x in runs]} steps (each in a fresh env)")
@@ -141,7 +149,9 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
               if view_culling else "view culling off: every geom drawn")
     culled += (f"; still layers on: {layers['layered']} of {layers['reads']} renders drew only the moving geoms, "
                f"the still layer drawn {layers['still_draws']} times ({layers['redraw_moved']} as a geom of it moved, "
-               f"{layers['redraw_absorb']} to take geoms at rest back), {layers['whole']} drawn whole"
+               f"{layers['redraw_absorb']} to take geoms at rest back), {layers['whole']} drawn whole; of the renders' "
+               f"time {layers['still_s']:.2f} s drew still layers, {layers['moving_s']:.2f} s the moving geoms; "
+               f"{layers['seg_from_rgb']} masks read the moving arm from the RGB frame's depth"
                if still_layers else "; still layers off: every frame drawn whole")
     culled += ("" if reads_masks else "; segmentation " + ("on every frame read (--all-masks)" if all_masks else
                                                              "on the first frame only (the policy reads no masks)"))
@@ -174,6 +184,9 @@ def main() -> None:
     ap.add_argument("--all-masks", action="store_true",
                     help="also profile the same episode with the segmentation rendered on every frame a query reads "
                          "(for a policy that reads no masks after its first frame: the holistic baseline)")
+    ap.add_argument("--arm-twice", action="store_true",
+                    help="also profile the same episode with the moving arm drawn again for the masks (not read from "
+                         "the RGB frame's depth)")
     ap.add_argument("--no-view-culling", action="store_true",
                     help="also profile the same episode with every geom drawn (LiberoEnv.view_culling off)")
     a, _ = ap.parse_known_args()  # `oawam bench env` passes its own argv through
@@ -184,6 +197,8 @@ def main() -> None:
             rows.append(("LIBERO's meshes, whole frames", *episode_profile(**prof, still_layers=False)))
         if a.all_masks:  # the same images, so the same actions: the cost of masks the policy does not read
             rows.append(("LIBERO's meshes, all masks", *episode_profile(**prof, all_masks=True)))
+        if a.arm_twice:  # the same masks, so the same actions: the cost of drawing the arm for the masks too
+            rows.append(("LIBERO's meshes, arm twice", *episode_profile(**prof, seg_from_rgb=False)))
         if a.no_view_culling:  # the same pixels, so the same actions: the cost of drawing what is out of view
             rows.append(("LIBERO's meshes, no culling", *episode_profile(**prof, view_culling=False)))
         if a.mesh_grid:

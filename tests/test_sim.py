@@ -301,6 +301,7 @@ def test_still_layers_leave_every_pixel_mask_and_depth_as_it_was():
                     env.step(np.array([0.2, -0.1, -0.2, 0, 0, 0, -1.0]))
             stats = env.layer_stats
             assert stats["layered"] >= 8 and draws[5] > draws[4], (axis, stats, draws)  # the moved object: drawn again
+            assert stats["seg_from_rgb"] >= 4, (axis, stats)  # the moving arm's masks came from its RGB frame's depth
     with LiberoEnv("libero_object", 0, get_config("lite"), cameras=False) as env:
         assert env.layer_stats is None  # no offscreen context: nothing to layer
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import gc
 import os
+import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
@@ -274,6 +275,7 @@ def cull_outside_view(env) -> dict[str, int] | None:
 
 STILL_TOL = 1e-7  # m of position, and of each rotation-matrix entry: a geom that moved less is still (layer_still_geoms)
 ABSORB_TRIANGLES = 20_000  # come-to-rest geoms drawn as moving that are worth drawing the still layer again for
+SPLIT_TRIANGLES = 20_000  # moving mesh triangles of one instance (the arm) worth drawing once for RGB and masks
 
 
 def _layer_key(m, d, ctx, cam: int) -> bytes:
@@ -306,8 +308,12 @@ def layer_still_geoms(env) -> dict | None:
     layers. Objects at rest creep by ~1e-14-1e-9 m per step under MuJoCo's soft contacts, which is why a
     tolerance is needed at all: a still geom is drawn up to 1e-7 m from its pose, ~1e-5 of a pixel at 64 px
     (a pixel spans ~1.5 cm of the table), so only a pixel whose centre lies that close to an edge could differ.
-    None has in any check: the tests, and closed-loop episodes that take the same actions as with whole frames
-    (bench/bench_env.py --no-still-layers; docs/evaluation.md).
+    In the RGB images and the masks none has in any check: the tests, closed-loop episodes that take the same
+    actions as with whole frames (bench/bench_env.py --no-still-layers; docs/evaluation.md), and 80 frames of
+    random arm motion that push objects about (libero_object 1, libero_10 0). In the depth map that check found
+    two pixels of LIBERO's basket, drawn 1.4e-8 m from its pose, ~5e-6 m off (in 2 of the 80 frames).
+    The moving arm is drawn once per frame for RGB and masks where the masks are read by instance (`seg_from_rgb`
+    below: its depth from the RGB pass stands in for it in the segmentation; the same masks).
     Sites (the gripper's) are drawn with the moving geoms (in the layer only while nothing moves, and then the
     layer is drawn again when one of them moves). The composite is a full render because, with shadows, reflections and
     anti-aliasing off and nothing transparent, a pixel of a full render is the nearest fragment of any geom:
@@ -328,7 +334,26 @@ def layer_still_geoms(env) -> dict | None:
         return None
     m, d = sim.model._model, sim.data._data
     layers: dict = {}  # (camera, segmentation, width, height) -> moving mask, poses drawn, key, image, depth
-    stats = dict(on=True, reads=0, layered=0, still_draws=0, redraw_moved=0, redraw_absorb=0, whole=0, layers=layers)
+    stats = dict(on=True, reads=0, layered=0, still_draws=0, redraw_moved=0, redraw_absorb=0, whole=0, layers=layers,
+                 still_s=0.0, moving_s=0.0,  # seconds spent drawing still layers and moving geoms (profiles)
+                 seg_from_rgb=0)  # masks whose moving arm came from the RGB frame's depth (see below)
+    # The masks are read by instance (robosuite's `geom_ids_to_instances`), so where every segmentation sensor of
+    # the env is instance-level, the moving geoms of the instance with the most triangles (the arm, ~127k of a
+    # LIBERO scene's ~310k) are drawn once per frame, for the RGB image, and their depth stands in for them in the
+    # segmentation: a pixel the arm is nearest at gets the id of one of its geoms (the same instance). Where the
+    # arm's depth ties with another geom's, the frame is drawn whole.
+    geom_inst = np.full(m.ngeom, -1)
+    cams = list(getattr(env, "camera_names", None) or [])
+    segs = list(getattr(env, "camera_segmentations", None) or [])
+    instances = getattr(getattr(env, "model", None), "geom_ids_to_instances", None) or {}
+    seg_cams: set[int] = set()
+    if instances and len(segs) == len(cams) and all(sg is None or list(sg) == ["instance"] for sg in segs):
+        order = {n: k for k, n in enumerate(dict.fromkeys(instances.values()))}
+        for g, n in instances.items():
+            if 0 <= g < m.ngeom:
+                geom_inst[g] = order[n]
+        seg_cams = {sim.model.camera_name2id(c) for c, sg in zip(cams, segs, strict=True) if sg is not None}
+
     render, read = ctx.render, ctx.read_pixels
     pending: list = []
 
@@ -354,6 +379,50 @@ def layer_still_geoms(env) -> dict | None:
                 return read(w, h, depth=True, segmentation=seg)
         finally:
             ctx.vopt.sitegroup[:] = sitegroup
+
+    def mesh_tris():  # live: the mesh grid may have changed them
+        return np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH, m.mesh_facenum[np.maximum(m.geom_dataid, 0)], 0)
+
+    def arm_of(moving: np.ndarray) -> np.ndarray | None:
+        """The moving geoms of the instance with the most triangles among them, where worth splitting off."""
+        ids = geom_inst[moving]
+        if not len(ids) or ids.max() < 0:
+            return None
+        tri = np.bincount(ids[ids >= 0], weights=mesh_tris()[moving][ids >= 0])
+        k = int(np.argmax(tri))
+        return moving & (geom_inst == k) if tri[k] > SPLIT_TRIANGLES else None
+
+    def draw_moving(w, h, cam, seg, still, pose, site_pose, key):
+        """The moving geoms (not in `still`) drawn alone with their depth; None where the frame must be drawn whole
+        (a tie of the arm's depth with another moving geom's)."""
+        t0 = time.perf_counter()
+        try:
+            moving = np.asarray(ctx.vopt.geomgroup, dtype=bool)[m.geom_group] & ~still
+            arm = arm_of(moving) if cam in seg_cams else None
+            rgb = layers.get((cam, False, w, h))  # this camera's RGB layer: the arm's depth of its last frame
+            if arm is not None and not seg:  # the arm and the rest apart; the arm's depth kept for the masks
+                img_a, dep_a = draw(w, h, cam, seg, ~arm, sites=False)
+                img_b, dep_b = draw(w, h, cam, seg, still | arm, sites=True)
+                rgb["arm"] = None
+                if np.any((dep_a == dep_b) & (dep_a < 1.0) & np.any(img_a != img_b, axis=-1)):
+                    return None  # a tie the z-test would break by draw order
+                rgb["arm"] = dict(mask=arm, pose=pose, sites=site_pose, key=key, depth=dep_a)
+            elif arm is not None and seg and rgb is not None and (a := rgb.get("arm")) is not None and \
+                    np.array_equal(a["mask"], arm) and np.array_equal(a["pose"], pose) and \
+                    np.array_equal(a["sites"], site_pose) and a["key"] == key:  # that RGB frame is this one
+                img_b, dep_b = draw(w, h, cam, seg, still | arm, sites=True)
+                dep_a = a["depth"]
+                if np.any((dep_a == dep_b) & (dep_a < 1.0)):  # which of the two a full render shows is not known
+                    return None
+                img_a = np.empty_like(img_b)
+                img_a[...] = (int(mujoco.mjtObj.mjOBJ_GEOM), int(np.flatnonzero(arm)[0]))
+                stats["seg_from_rgb"] += 1
+            else:
+                return draw(w, h, cam, seg, still, sites=True)
+            near = dep_a < dep_b
+            return np.where(near[..., None], img_a, img_b), np.where(near, dep_a, dep_b)
+        finally:
+            stats["moving_s"] += time.perf_counter() - t0
 
     def whole(w, h, cam, seg, width, height, depth, segmentation):  # one render of everything, as robosuite's
         stats["whole"] += 1
@@ -386,20 +455,24 @@ def layer_still_geoms(env) -> dict | None:
             stats["redraw_moved"] += redraw
         if not redraw:  # geoms drawn as moving that have come to rest: take them back into the layer
             spare = shown & ~lay["still"] & ~moving
-            tris = np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH, m.mesh_facenum[np.maximum(m.geom_dataid, 0)], 0)
-            redraw = int(tris[spare].sum()) > ABSORB_TRIANGLES
+            redraw = int(mesh_tris()[spare].sum()) > ABSORB_TRIANGLES
             stats["redraw_absorb"] += redraw
         if redraw:
             lay["still"], lay["pose"] = shown & ~moving, pose
             with_sites = not moving.any()  # else the sites are drawn with the moving geoms
             lay["sites"] = site_pose if with_sites else None
+            t0 = time.perf_counter()
             lay["img"], lay["depth"] = draw(w, h, cam, seg, ~lay["still"], sites=with_sites)
+            stats["still_s"] += time.perf_counter() - t0
             stats["still_draws"] += 1
         still = lay["still"] & shown
         if not (shown & ~still).any():  # the layer is everything: it is the frame
             img, dep = lay["img"].copy(), lay["depth"].copy()
         else:
-            mov, dmov = draw(w, h, cam, seg, still, sites=True)
+            drawn = draw_moving(w, h, cam, seg, still, pose, site_pose, key)
+            if drawn is None:
+                return whole(w, h, cam, seg, width, height, depth, segmentation)
+            mov, dmov = drawn
             img_s, dep_s = lay["img"], lay["depth"]
             differ = np.any(mov != img_s, axis=-1)
             if np.any((dmov == dep_s) & (dmov < 1.0) & differ):  # a tie the z-test would break by draw order

@@ -306,6 +306,41 @@ def test_still_layers_leave_every_pixel_mask_and_depth_as_it_was():
         assert env.layer_stats is None  # no offscreen context: nothing to layer
 
 
+@pytest.mark.sim
+def test_still_layer_parts_keep_pixels_and_masks_under_pushing_and_depth_exact_where_read():
+    """Without depth (the default lite perception) a part of the still layer may be drawn up to STILL_TOL from its
+    pose: along random arm motion that pushes objects about, the agentview and wrist images and the instance masks
+    stay the same to the bit as whole frames, the parts are reused rather than drawn again every frame, and the
+    moving arm's masks come from its RGB frame's depth. An env that renders depth redraws a part whenever a geom
+    of it moved at all (`part_tol` 0), so its depth is the whole frame's too (checked in the test above)."""
+    from oawam_lite.sim.env import STILL_TOL, LiberoEnv
+
+    rng = np.random.default_rng(0)
+    with LiberoEnv("libero_object", 1, get_config("lite"), depth=False) as env:
+        assert env.layer_stats["part_tol"] == STILL_TOL
+        env.reset(init_state=0)
+        frames = 12
+        for k in range(frames):
+            layered = env.observe()
+            env.still_layers = False
+            whole = env.observe()
+            env.still_layers = True
+            for key in ("agentview_rgb", "eye_in_hand_rgb", "seg"):
+                np.testing.assert_array_equal(whole[key], layered[key], err_msg=f"frame {k}: {key}")
+            a = rng.uniform(-1.0, 1.0, 7)
+            a[3:6] *= 0.3
+            for _ in range(2):
+                env.step(a)
+        stats = env.layer_stats
+        parts = len(stats["layers"][(env.sim.model.camera_name2id("agentview"), False, 64, 64)]["parts"])
+        assert parts >= 5, stats  # the world, the robot's base and the objects each have their part
+        # drawn every frame, the parts of RGB and masks would take 2 * parts * frames draws; reused, under half that
+        assert stats["still_draws"] < parts * frames, stats
+        assert stats["seg_from_rgb"] >= frames - 2, stats
+    with LiberoEnv("libero_object", 1, get_config("lite"), depth=True) as env:
+        assert env.layer_stats["part_tol"] == 0.0
+
+
 def test_demo_file_of_another_expert_site_sizes_is_refused(tmp_path):
     """A task file whose demos the expert made with other region sizes (`expert_site_sizes`; absent: the shrunk sites
     of every demo set before 2026-12-18) is refused by name instead of being reused or extended, and is kept."""

@@ -274,7 +274,6 @@ def cull_outside_view(env) -> dict[str, int] | None:
 
 
 STILL_TOL = 1e-7  # m of position, and of each rotation-matrix entry: a geom that moved less is still (layer_still_geoms)
-ABSORB_TRIANGLES = 20_000  # come-to-rest geoms drawn as moving that are worth drawing the still layer again for
 SPLIT_TRIANGLES = 20_000  # moving mesh triangles of one instance (the arm) worth drawing once for RGB and masks
 
 
@@ -293,34 +292,37 @@ def _layer_key(m, d, ctx, cam: int) -> bytes:
     return h.digest()
 
 
-def layer_still_geoms(env) -> dict | None:
+def layer_still_geoms(env, exact_depth: bool = False) -> dict | None:
     """Make every offscreen render of `env` draw only the geoms that moved, over a cached layer of those that did
-    not; the pixels, masks and depth are those of one render of everything (to the bit in every check so far:
-    tests/test_sim.py; the one bound is below).
+    not; the pixels and masks are those of one render of everything, and with `exact_depth` the depth too (to the
+    bit in every check so far: tests/test_sim.py; the one bound is below).
 
-    Per camera and mode (RGB or segmentation) the env keeps a *still layer*: every shown geom that has not moved
-    since it was drawn (the table, the fixtures, the objects at rest; in LIBERO's scenes ~60% of the triangles),
-    with its depth. A render then draws the *moving* geoms alone (those that moved since the camera's previous
-    frame: the robot and whatever it carries or pushes) with their depth, and each pixel takes the nearer of the
-    two. A geom of the layer that has moved more than `STILL_TOL` (1e-7 m, and 1e-7 in each rotation-matrix
-    entry) from where it was drawn makes the layer be drawn again, as does a geom drawn as moving that has come
-    to rest when there are more than `ABSORB_TRIANGLES` of those; `LiberoEnv.reset` and `set_state` forget the
-    layers. Objects at rest creep by ~1e-14-1e-9 m per step under MuJoCo's soft contacts, which is why a
-    tolerance is needed at all: a still geom is drawn up to 1e-7 m from its pose, ~1e-5 of a pixel at 64 px
-    (a pixel spans ~1.5 cm of the table), so only a pixel whose centre lies that close to an edge could differ.
-    In the RGB images and the masks none has in any check: the tests, closed-loop episodes that take the same
-    actions as with whole frames (bench/bench_env.py --no-still-layers; docs/evaluation.md), and 80 frames of
-    random arm motion that push objects about (libero_object 1, libero_10 0). In the depth map that check found
-    two pixels of LIBERO's basket, drawn 1.4e-8 m from its pose, ~5e-6 m off (in 2 of the 80 frames).
-    The moving arm is drawn once per frame for RGB and masks where the masks are read by instance (`seg_from_rgb`
-    below: its depth from the RGB pass stands in for it in the segmentation; the same masks).
-    Sites (the gripper's) are drawn with the moving geoms (in the layer only while nothing moves, and then the
-    layer is drawn again when one of them moves). The composite is a full render because, with shadows, reflections and
-    anti-aliasing off and nothing transparent, a pixel of a full render is the nearest fragment of any geom:
-    where the two layers' depths tie on different pixels, or any precondition does not hold, the frame is drawn
-    whole instead. Returns its live state {on, reads, layered, still_draws (redraw_moved of them because a geom of
-    the layer moved, redraw_absorb to take geoms at rest back), whole}; None where the env has no offscreen context
-    or no hidden geom group."""
+    Per camera and mode (RGB or segmentation) the env keeps a *still layer* in parts, one per root body (the world's
+    geoms, the robot's base, each object, each fixture): the shown geoms of that body tree that have not moved since
+    they were drawn, with their depth. A render then draws the *moving* geoms alone (those that moved since the
+    camera's previous frame: the robot and whatever it carries or pushes) and the sites, with their depth, and each
+    pixel takes the nearest of the parts and the moving pass. A part is drawn again when a geom of it starts to move
+    (it is then drawn with the moving geoms), comes to rest (taken back), or is found more than `part_tol` from where
+    it was drawn: `STILL_TOL` (1e-7 m, and 1e-7 in each rotation-matrix entry), or 0 with `exact_depth`. A pushed
+    object so costs its own triangles, not the whole layer's. `LiberoEnv.reset` and `set_state` forget the layers;
+    a camera that moved (the wrist's, every frame) is drawn whole until it keeps still.
+    Objects at rest creep by ~1e-14-1e-9 m per step under MuJoCo's soft contacts, which is why a tolerance pays: a
+    still geom is drawn up to 1e-7 m from its pose, ~1e-5 of a pixel at 64 px (a pixel spans ~1.5 cm of the table),
+    so only a pixel whose centre lies that close to an edge could differ. In the RGB images and the masks none has
+    in any check: the tests, closed-loop episodes that take the same actions as with whole frames
+    (bench/bench_env.py --no-still-layers; docs/evaluation.md), and 80 frames of random arm motion that push objects
+    about (libero_object 1, libero_10 0). In the depth map that check finds such pixels (LIBERO's basket, drawn
+    1.4e-8 m from its pose, ~5e-6 m off at 1-2 pixels, in 72 of the 80 frames), so an env that renders depth (the
+    camera-frame poses read it) keeps `exact_depth`: there every geom is drawn where it is, and the same check finds
+    no pixel off; a creeping object's part is then drawn again each frame (dearer: docs/evaluation.md).
+    Where every segmentation sensor of the env is instance-level, the moving arm is drawn once per frame, for the
+    RGB image, and its depth stands in for it in the masks (counted in `seg_from_rgb`; see below).
+    The composite is a full render because, with shadows, reflections and anti-aliasing off and nothing
+    transparent, a pixel of a full render is the nearest fragment of any geom: where two layers' depths tie with
+    different pixels, or any precondition does not hold, the frame is drawn whole instead. Returns its live state
+    {on, part_tol, reads, layered, still_draws (redraw_moved of them because a geom of a part moved, redraw_absorb
+    to take geoms at rest back; the others are first draws), whole, seg_from_rgb, still_s, moving_s}; None where
+    the env has no offscreen context or no hidden geom group."""
     import mujoco
 
     sim = env.sim
@@ -336,7 +338,9 @@ def layer_still_geoms(env) -> dict | None:
     layers: dict = {}  # (camera, segmentation, width, height) -> moving mask, poses drawn, key, image, depth
     stats = dict(on=True, reads=0, layered=0, still_draws=0, redraw_moved=0, redraw_absorb=0, whole=0, layers=layers,
                  still_s=0.0, moving_s=0.0,  # seconds spent drawing still layers and moving geoms (profiles)
-                 seg_from_rgb=0)  # masks whose moving arm came from the RGB frame's depth (see below)
+                 seg_from_rgb=0,  # masks whose moving arm came from the RGB frame's depth (see below)
+                 # how far (m, and rotation-matrix entry) a still geom may be from where its part was drawn
+                 part_tol=0.0 if exact_depth else STILL_TOL)
     # The masks are read by instance (robosuite's `geom_ids_to_instances`), so where every segmentation sensor of
     # the env is instance-level, the moving geoms of the instance with the most triangles (the arm, ~127k of a
     # LIBERO scene's ~310k) are drawn once per frame, for the RGB image, and their depth stands in for them in the
@@ -379,6 +383,11 @@ def layer_still_geoms(env) -> dict | None:
                 return read(w, h, depth=True, segmentation=seg)
         finally:
             ctx.vopt.sitegroup[:] = sitegroup
+
+    geom_root = m.body_rootid[m.geom_bodyid]  # the still layer's parts: one per root body (world, each object, ...)
+
+    def sites_shown() -> bool:
+        return m.nsite > 0 and bool(np.asarray(ctx.vopt.sitegroup, dtype=bool)[m.site_group].any())
 
     def mesh_tris():  # live: the mesh grid may have changed them
         return np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH, m.mesh_facenum[np.maximum(m.geom_dataid, 0)], 0)
@@ -443,44 +452,51 @@ def layer_still_geoms(env) -> dict | None:
         key = _layer_key(m, d, ctx, cam)
         lay = layers.get((cam, bool(seg), w, h))
         if lay is None or lay["key"] != key:
-            lay = layers[(cam, bool(seg), w, h)] = dict(key=key, still=None, prev=None)
+            layers[(cam, bool(seg), w, h)] = dict(key=key, parts={}, prev=None, arm=None)
+            if lay is not None:  # the camera moved (the wrist's, each frame): drawn whole until it keeps still
+                return whole(w, h, cam, seg, width, height, depth, segmentation)
+            lay = layers[(cam, bool(seg), w, h)]
         # moving now: moved since this camera's previous frame (nothing is known to move at the first)
         moving = (shown & np.any(np.abs(pose - lay["prev"]) > STILL_TOL, axis=1)) if lay["prev"] is not None \
             else np.zeros(m.ngeom, bool)
         lay["prev"] = pose
-        redraw = lay["still"] is None
-        if not redraw:  # a geom of the layer moved from where it was drawn, or a site the layer holds did
-            redraw = bool(np.any(lay["still"] & np.any(np.abs(pose - lay["pose"]) > STILL_TOL, axis=1)))
-            redraw |= lay["sites"] is not None and bool(np.any(np.abs(site_pose - lay["sites"]) > STILL_TOL))
-            stats["redraw_moved"] += redraw
-        if not redraw:  # geoms drawn as moving that have come to rest: take them back into the layer
-            spare = shown & ~lay["still"] & ~moving
-            redraw = int(mesh_tris()[spare].sum()) > ABSORB_TRIANGLES
-            stats["redraw_absorb"] += redraw
-        if redraw:
-            lay["still"], lay["pose"] = shown & ~moving, pose
-            with_sites = not moving.any()  # else the sites are drawn with the moving geoms
-            lay["sites"] = site_pose if with_sites else None
+        parts = lay["parts"]
+        roots = np.unique(geom_root[shown & ~moving])
+        for r in [r for r in parts if r not in roots]:
+            del parts[r]  # every geom of it moves now: drawn with the moving geoms until they rest
+        for r in roots:  # each root body's still geoms: its part of the layer
+            part, mine = parts.get(r), shown & ~moving & (geom_root == r)
+            if part is not None:
+                moved = bool(np.any(part["still"] & mine & np.any(np.abs(pose - part["pose"]) > stats["part_tol"], axis=1)))
+                left = bool(np.any(part["still"] & ~mine))  # a geom of it moves now
+                if not (moved or left or np.any(mine & ~part["still"])):  # (the last: a geom came to rest)
+                    continue
+                stats["redraw_moved" if moved or left else "redraw_absorb"] += 1
             t0 = time.perf_counter()
-            lay["img"], lay["depth"] = draw(w, h, cam, seg, ~lay["still"], sites=with_sites)
+            img, dep = draw(w, h, cam, seg, ~mine, sites=False)
             stats["still_s"] += time.perf_counter() - t0
             stats["still_draws"] += 1
-        still = lay["still"] & shown
-        if not (shown & ~still).any():  # the layer is everything: it is the frame
-            img, dep = lay["img"].copy(), lay["depth"].copy()
-        else:
+            parts[r] = dict(still=mine, pose=pose, img=img, depth=dep)
+        still = np.zeros(m.ngeom, bool)
+        for part in parts.values():
+            still |= part["still"]
+        if (shown & ~still).any() or sites_shown():  # the moving geoms and the sites, over the parts
             drawn = draw_moving(w, h, cam, seg, still, pose, site_pose, key)
             if drawn is None:
                 return whole(w, h, cam, seg, width, height, depth, segmentation)
-            mov, dmov = drawn
-            img_s, dep_s = lay["img"], lay["depth"]
-            differ = np.any(mov != img_s, axis=-1)
-            if np.any((dmov == dep_s) & (dmov < 1.0) & differ):  # a tie the z-test would break by draw order
+            stack = [drawn, *((part["img"], part["depth"]) for part in parts.values())]
+        else:
+            stack = [(part["img"], part["depth"]) for part in parts.values()]
+        imgs = np.stack([a for a, _ in stack])
+        deps = np.stack([b for _, b in stack])
+        near = np.argmin(deps, axis=0)  # each pixel: the layer with the nearest fragment
+        dep = np.take_along_axis(deps, near[None], axis=0)[0]
+        img = np.take_along_axis(imgs, near[None, ..., None], axis=0)[0]
+        tied = (deps == dep[None]) & (dep < 1.0)[None]
+        if np.any(tied.sum(axis=0) > 1):  # fragments at the same depth in two layers: the same colour, or drawn whole
+            if np.any(tied[..., None] & np.any(imgs != img[None], axis=-1, keepdims=True)):
                 return whole(w, h, cam, seg, width, height, depth, segmentation)
-            near = dmov < dep_s
-            img = np.where(near[..., None], mov, img_s)
-            dep = np.where(near, dmov, dep_s)
-            stats["layered"] += 1
+        stats["layered"] += 1
         return (img, dep) if depth else img
 
     def forget():
@@ -589,7 +605,9 @@ class LiberoEnv:
         self.cull_stats = cull_outside_view(self.raw) if self.cameras else None
         self.view_culling = self._view_culling
         # {on, reads, layered, still_draws, whole}: renders that drew only the moving geoms over a still layer
-        self.layer_stats = layer_still_geoms(self.raw) if self.cameras else None
+        # an env that renders depth (camera-frame poses read it) redraws a part of the still layer whenever a geom
+        # of it moved at all: its depth is then exact too (see layer_still_geoms)
+        self.layer_stats = layer_still_geoms(self.raw, exact_depth=self.depth) if self.cameras else None
         self.still_layers = self._still_layers
         self._refresh_names()
 

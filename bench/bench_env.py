@@ -148,8 +148,9 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
               f"({100 * cull['culled'] / max(cull['triangles'], 1):.1f}%) over {cull['renders']} renders"
               if view_culling else "view culling off: every geom drawn")
     culled += (f"; still layers on: {layers['layered']} of {layers['reads']} renders drew only the moving geoms, "
-               f"the still layer drawn {layers['still_draws']} times ({layers['redraw_moved']} as a geom of it moved, "
-               f"{layers['redraw_absorb']} to take geoms at rest back), {layers['whole']} drawn whole; of the renders' "
+               f"parts of the still layer drawn {layers['still_draws']} times ({layers['redraw_moved']} as a geom of "
+               f"one moved, {layers['redraw_absorb']} to take geoms at rest back, the others first draws), "
+               f"{layers['whole']} drawn whole; of the renders' "
                f"time {layers['still_s']:.2f} s drew still layers, {layers['moving_s']:.2f} s the moving geoms; "
                f"{layers['seg_from_rgb']} masks read the moving arm from the RGB frame's depth"
                if still_layers else "; still layers off: every frame drawn whole")

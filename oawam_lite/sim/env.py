@@ -335,7 +335,7 @@ def layer_still_geoms(env, exact_depth: bool = False) -> dict | None:
     if hidden is None:
         return None
     m, d = sim.model._model, sim.data._data
-    layers: dict = {}  # (camera, segmentation, width, height) -> moving mask, poses drawn, key, image, depth
+    layers: dict = {}  # (camera, segmentation, width, height) -> key, prev (poses), parts {root: ...}, arm (RGB's)
     stats = dict(on=True, reads=0, layered=0, still_draws=0, redraw_moved=0, redraw_absorb=0, whole=0, layers=layers,
                  still_s=0.0, moving_s=0.0,  # seconds spent drawing still layers and moving geoms (profiles)
                  seg_from_rgb=0,  # masks whose moving arm came from the RGB frame's depth (see below)

@@ -487,6 +487,8 @@ def layer_still_geoms(env, exact_depth: bool = False) -> dict | None:
             stack = [drawn, *((part["img"], part["depth"]) for part in parts.values())]
         else:
             stack = [(part["img"], part["depth"]) for part in parts.values()]
+        if not stack:  # nothing shown at all
+            return whole(w, h, cam, seg, width, height, depth, segmentation)
         imgs = np.stack([a for a, _ in stack])
         deps = np.stack([b for _, b in stack])
         near = np.argmin(deps, axis=0)  # each pixel: the layer with the nearest fragment

@@ -880,9 +880,13 @@ def table_roles_four_suites(ro4: pd.DataFrame, ro4_np: pd.DataFrame, results: Pa
     changed: set[tuple[str, int]] = set()
     path = folder / "inputs.csv"
     if path.exists():
-        inp = pd.read_csv(path, keep_default_na=False)
-        inp = inp[(inp["setting"] == ROLES4_SETTING) & (inp["where"] == "demo") & (inp["differs"] != "")]
-        changed = {(str(s), int(t)) for s, t in zip(inp["suite"], inp["task"], strict=True)}
+        try:
+            inp = pd.read_csv(path, keep_default_na=False)
+            inp = inp[(inp["setting"] == ROLES4_SETTING) & (inp["where"] == "demo") & (inp["differs"] != "")]
+            changed = {(str(s), int(t)) for s, t in zip(inp["suite"], inp["task"], strict=True)}
+        except (pd.errors.EmptyDataError, pd.errors.ParserError, KeyError, ValueError) as e:
+            lines += [f"_`{path}` cannot be read ({type(e).__name__}: {e}); `oawam same-inputs` writes it again. "
+                      "Only the pooled row is shown._", ""]
     else:
         lines += [f"_No `{path}`: the tasks whose inputs the switch changes are not known, so only the pooled row "
                   "is shown._", ""]

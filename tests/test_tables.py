@@ -671,6 +671,12 @@ def test_roles_four_suites_compares_the_same_episodes_and_splits_the_changed_tas
     assert f"| the other tasks (the same inputs: only the retrained model differs) | {Rate(5, 10)} | {Rate(5, 10)} | +0.0" in text
     assert f"| all episodes both ran | {Rate(15, 20)} | {Rate(7, 20)} |" in text  # init 10 left out
     assert "libero_goal task 4 |" not in text  # an unchanged task has no row of its own
+    # a damaged inputs.csv is named, the pooled row still shown, and the file left as it is
+    (four / "inputs.csv").write_text("setting,where\nroles_from=instruction\n")
+    before = (four / "inputs.csv").read_bytes()
+    text = table_roles_four_suites(ro4, ro4_np, res)
+    assert "cannot be read (KeyError" in text and f"| all episodes both ran | {Rate(15, 20)}" in text
+    assert "libero_goal task 3 |" not in text and (four / "inputs.csv").read_bytes() == before
 
 
 def test_roles_four_suites_without_the_retrained_rows_says_what_to_run(tmp_path):

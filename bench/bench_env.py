@@ -6,6 +6,8 @@ Run: `oawam bench env` or `.venv/bin/python bench/bench_env.py [--steps 30] [--s
 `--episode [--checkpoint data/checkpoints/lite_V0_stage2]`: the episode as `oawam eval` runs it (lazy
 rendering), profiled into physics (env steps), renders, perception and the model, then the same actions
 replayed in a fresh env with every camera off (physics only); prints episode / physics-only.
+`--episode --tasks 0,1,...,9`: that episode on each of these tasks in one run, then each ratio and their median
+and largest (one episode is one sample of a noisy host; a failing 280-step episode is the costliest kind).
 The env leaves out of each render the geoms outside the camera's view (`LiberoEnv.view_culling`, the same
 pixels); `--no-view-culling` adds the same episode with every geom drawn. Each render draws only the geoms
 that moved over a cached layer of the still ones (`LiberoEnv.still_layers`, the same pixels);
@@ -168,12 +170,32 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     return wall, physics, np.stack(actions)
 
 
+def _across_tasks(checkpoint: str, suite: str, tasks: list[int], init_state: int, repeat: int) -> None:
+    """The episode of `init_state` on each task, one after the other in this process (the same host load for all),
+    each profiled as `episode_profile` does; then one line per episode and the median and largest ratio."""
+    rows = []
+    for task in tasks:
+        wall, physics, acts = episode_profile(checkpoint, suite, task, init_state, repeat=repeat)
+        rows.append((task, len(acts), wall, physics))
+    print(f"\n{checkpoint}, {suite}, init state {init_state}, the fastest of {max(1, repeat)} each:")
+    print("  task  steps  episode s  physics s  ratio")
+    for task, steps, wall, physics in rows:
+        print(f"  {task:4d}  {steps:5d}  {wall:9.2f}  {physics:9.2f}  {wall / physics:4.2f}x")
+    ratios = np.array([w / p for _, _, w, p in rows])
+    total = sum(w for *_, w, _ in rows) / sum(p for *_, p in rows)
+    print(f"ratio episode / physics-only: median {np.median(ratios):.2f}x, largest {ratios.max():.2f}x "
+          f"(task {rows[int(ratios.argmax())][0]}), all {len(rows)} episodes' walls over their physics {total:.2f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--task", type=int, default=0)
+    ap.add_argument("--tasks", default=None,
+                    help="--episode: profile init state --init-state of each of these tasks (comma list) in one run "
+                         "and print the ratio of each beside their median and largest")
     ap.add_argument("--episode", action="store_true", help="profile one closed-loop episode against its physics")
     ap.add_argument("--checkpoint", default="data/checkpoints/lite_V0_stage2")
     ap.add_argument("--init-state", type=int, default=0)
@@ -191,6 +213,9 @@ def main() -> None:
     ap.add_argument("--no-view-culling", action="store_true",
                     help="also profile the same episode with every geom drawn (LiberoEnv.view_culling off)")
     a, _ = ap.parse_known_args()  # `oawam bench env` passes its own argv through
+    if a.episode and a.tasks:
+        _across_tasks(a.checkpoint, a.suite, [int(t) for t in a.tasks.split(",")], a.init_state, a.repeat)
+        return
     if a.episode:
         prof = dict(checkpoint=a.checkpoint, suite=a.suite, task=a.task, init_state=a.init_state, repeat=a.repeat)
         rows = [("LIBERO's meshes", *episode_profile(**prof))]

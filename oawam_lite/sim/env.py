@@ -210,6 +210,13 @@ def outside_view(model, data, camera_id: int, aspect: float, geoms: np.ndarray) 
     return geoms[out]
 
 
+def geom_triangles(m) -> np.ndarray:
+    """Each geom's mesh triangles, 0 for a primitive; read live, as the mesh grid may have changed them."""
+    import mujoco
+
+    return np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH, m.mesh_facenum[np.maximum(m.geom_dataid, 0)], 0)
+
+
 def _hidden_group(ctx) -> int | None:
     """The first geom group the offscreen context does not draw (None if it draws all): where a render hook puts the
     geoms it leaves out of one render."""
@@ -256,15 +263,15 @@ def cull_outside_view(env) -> dict[str, int] | None:
         flags = ctx.scn.flags
         exact = not (flags[mujoco.mjtRndFlag.mjRND_SHADOW] or flags[mujoco.mjtRndFlag.mjRND_REFLECTION])
         shown = np.asarray(ctx.vopt.geomgroup, dtype=bool)[m.geom_group[meshes]]
-        tris = np.asarray(m.mesh_facenum)[m.geom_dataid[meshes]]  # live: the mesh grid may have changed them
+        tris = geom_triangles(m)
         cut = meshes[:0]
         if stats["on"] and exact and camera_id is not None and camera_id >= 0:
             cut = outside_view(m, d, camera_id, width / height, meshes[shown])
         stats["renders"] += 1
-        stats["triangles"] += int(tris[shown].sum())
+        stats["triangles"] += int(tris[meshes[shown]].sum())
         if not len(cut):
             return render(width, height, camera_id=camera_id, segmentation=segmentation)
-        stats["culled"] += int(np.asarray(m.mesh_facenum)[m.geom_dataid[cut]].sum())
+        stats["culled"] += int(tris[cut].sum())
         with _geoms_hidden(m, cut, hidden):
             return render(width, height, camera_id=camera_id, segmentation=segmentation)
 
@@ -389,15 +396,12 @@ def layer_still_geoms(env, exact_depth: bool = False) -> dict | None:
     def sites_shown() -> bool:
         return m.nsite > 0 and bool(np.asarray(ctx.vopt.sitegroup, dtype=bool)[m.site_group].any())
 
-    def mesh_tris():  # live: the mesh grid may have changed them
-        return np.where(m.geom_type == mujoco.mjtGeom.mjGEOM_MESH, m.mesh_facenum[np.maximum(m.geom_dataid, 0)], 0)
-
     def arm_of(moving: np.ndarray) -> np.ndarray | None:
         """The moving geoms of the instance with the most triangles among them, where worth splitting off."""
         ids = geom_inst[moving]
         if not len(ids) or ids.max() < 0:
             return None
-        tri = np.bincount(ids[ids >= 0], weights=mesh_tris()[moving][ids >= 0])
+        tri = np.bincount(ids[ids >= 0], weights=geom_triangles(m)[moving][ids >= 0])
         k = int(np.argmax(tri))
         return moving & (geom_inst == k) if tri[k] > SPLIT_TRIANGLES else None
 

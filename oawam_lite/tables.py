@@ -896,17 +896,46 @@ def table_roles_four_suites(ro4: pd.DataFrame, ro4_np: pd.DataFrame, results: Pa
               for s, t in sorted(changed)]
     if changed:
         groups.append(("the tasks the switch changes, pooled", a[is_changed_a], b[is_changed]))
-        groups.append(("the other tasks (the same inputs: only the retrained model differs)",
-                       a[[not c for c in is_changed_a]], b[[not c for c in is_changed]]))
+        other_a, other_b = a[[not c for c in is_changed_a]], b[[not c for c in is_changed]]
+        groups.append(("the other tasks (the same inputs: only the retrained model differs)", other_a, other_b))
+        groups += [(f"the other tasks of {s}", other_a[other_a["suite"] == s], other_b[other_b["suite"] == s])
+                   for s in sorted(set(other_b["suite"]))]
     groups.append(("all episodes both ran", a, b))
     lines += [markdown_table(pd.DataFrame([{"episodes": name, "BDDL roles (lite4 V0)": str(rate_of(x)) if len(x) else "not run",
                                             f"{ROLES4_SETTING} (lite4 V0, retrained)": str(rate_of(y)) if len(y) else "not run",
                                             "BDDL - instruction": _gain(x, y)}
                                            for name, x, y in groups])), ""]
+    if changed:
+        lines += [_retraining_spread(a, b, changed), ""]
     srcs = sorted(set(a.get("source_file", [])) | {f"{NONPRIV_FOLDER}/{f}" for f in b.get("source_file", [])})
     lines += [f"Sources: {len(a) + len(b)} rows of {', '.join(f'`{n}`' for n in srcs)} under `{folder}`; "
               f"checkpoints {', '.join(f'`{c}`' for c in sorted(set(a['checkpoint']) | set(b['checkpoint'])))}.", ""]
     return "\n".join(lines) + "\n"
+
+
+def _retraining_spread(a: pd.DataFrame, b: pd.DataFrame, changed: set[tuple[str, int]]) -> str:
+    """A sentence: how far the two models' success differs per task where their inputs are the same (what a
+    retraining alone does), against the differences on the tasks the switch changes."""
+    pa = a.groupby(["suite", "task"])["success"].agg(["mean", "size"])
+    pb = b.groupby(["suite", "task"])["success"].mean()
+    d = (100 * (pa["mean"] - pb)).dropna()
+    is_changed = [k in changed for k in d.index]
+    same, diff = d[[not c for c in is_changed]], d[is_changed]
+    if len(same) < 2:
+        return "_Too few tasks with the same inputs to show what a retraining alone changes._"
+    n = pa["size"][same.index]
+    ns = f"n = {int(n.min())}" if n.min() == n.max() else f"n = {int(n.min())}-{int(n.max())}"
+    text = (f"What a retraining alone changes: on the {len(same)} tasks whose inputs are the same ({ns} episodes "
+            f"each, the same episodes for both models), the per-task difference runs from {same.min():+.0f} to "
+            f"{same.max():+.0f} points (standard deviation {same.std():.1f}; {int((same.abs() >= 30).sum())} tasks "
+            f"differ by 30 points or more).")
+    if len(diff):
+        inside = bool(diff.abs().max() <= same.abs().max())
+        text += (f" The tasks the switch changes (n = {', '.join(str(int(k)) for k in pa['size'][diff.index])}) "
+                 f"differ by {diff.min():+.0f} to {diff.max():+.0f} points: "
+                 + ("within that spread, so these two trainings cannot tell the switch's effect from a "
+                    "retraining's." if inside else "beyond that spread on at least one task."))
+    return text
 
 
 # ---- the entry point ------------------------------------------------------------------------------------------------

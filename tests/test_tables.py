@@ -650,15 +650,16 @@ def test_roles_four_suites_compares_the_same_episodes_and_splits_the_changed_tas
     res = tmp_path / "results"
     four = res / FOUR_SUITE_FOLDER
     append_rows(four / "eval_V0_libero_goal.csv",
-                _goal_rows(bddl, 3, 10, range(10)) + _goal_rows(bddl, 4, 5, range(10)), COLS)
+                _goal_rows(bddl, 3, 10, range(10)) + _goal_rows(bddl, 4, 5, range(10)) + _goal_rows(bddl, 5, 6, range(10)),
+                COLS)
     # the retrained model: task 3 (roles changed) 2 of 10, task 4 (unchanged) 5 of 10, and one episode the BDDL
     # model never ran (init 10, solved), which the comparison must leave out
     append_rows(four / NONPRIV_FOLDER / "eval_V0_roles_from-instruction_libero_goal.csv",
                 _goal_rows(instr, 3, 2, range(10)) + _goal_rows(instr, 4, 5, range(10))
-                + _goal_rows(instr, 4, 1, [10]), COLS)
+                + _goal_rows(instr, 4, 1, [10]) + _goal_rows(instr, 5, 2, range(10)), COLS)
     rows = [dict(setting=ROLES4_SETTING, against="privileged", where="demo", suite="libero_goal", task=t, axis="none",
                  level=0, episode=f"d{t}", differs="slot_names" if t == 3 else "", unseen="", warning="")
-            for t in (3, 4)]
+            for t in (3, 4, 5)]
     pd.DataFrame(rows, columns=COLUMNS).to_csv(four / "inputs.csv", index=False)
 
     ro4, _ = load_results(four)["rollouts"]
@@ -668,14 +669,18 @@ def test_roles_four_suites_compares_the_same_episodes_and_splits_the_changed_tas
     assert f"| libero_goal task 3 | {Rate(10, 10)} | {Rate(2, 10)} | +80.0" in text
     assert "paired on 10: 8 vs 0" in text
     assert f"| the tasks the switch changes, pooled | {Rate(10, 10)} | {Rate(2, 10)} |" in text
-    assert f"| the other tasks (the same inputs: only the retrained model differs) | {Rate(5, 10)} | {Rate(5, 10)} | +0.0" in text
-    assert f"| all episodes both ran | {Rate(15, 20)} | {Rate(7, 20)} |" in text  # init 10 left out
+    assert f"| the other tasks (the same inputs: only the retrained model differs) | {Rate(11, 20)} | {Rate(7, 20)} | +20.0" in text
+    assert f"| the other tasks of libero_goal | {Rate(11, 20)} | {Rate(7, 20)} |" in text
+    assert f"| all episodes both ran | {Rate(21, 30)} | {Rate(7 + 2, 30)} |" in text  # init 10 left out
     assert "libero_goal task 4 |" not in text  # an unchanged task has no row of its own
+    # what a retraining alone changes (tasks 4 and 5: +0 and +40 points) against the changed task's +80
+    assert "on the 2 tasks whose inputs are the same (n = 10 episodes each" in text
+    assert "runs from +0 to +40 points" in text and "(n = 10) differ by +80 to +80 points: beyond that spread" in text
     # a damaged inputs.csv is named, the pooled row still shown, and the file left as it is
     (four / "inputs.csv").write_text("setting,where\nroles_from=instruction\n")
     before = (four / "inputs.csv").read_bytes()
     text = table_roles_four_suites(ro4, ro4_np, res)
-    assert "cannot be read (KeyError" in text and f"| all episodes both ran | {Rate(15, 20)}" in text
+    assert "cannot be read (KeyError" in text and f"| all episodes both ran | {Rate(21, 30)}" in text
     assert "libero_goal task 3 |" not in text and (four / "inputs.csv").read_bytes() == before
 
 

@@ -128,6 +128,8 @@ def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, 
     lazy = lazy_render and not record and env.cameras
     masks = bool(getattr(policy, "reads_masks", True))
     seed_everything(seed)
+    if lazy:  # the reset's own observation is not read (the settle steps follow): it renders nothing
+        _render_off(env)
     obs = env.reset(init_state=init_state)
     # MuJoCo warm-starts its solver from the previous step's accelerations, which survive a reset inside the
     # same model: clear them so an episode does not depend on the one run before it in this env
@@ -137,8 +139,6 @@ def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, 
     for robot in env.raw.robots:
         if hasattr(robot.gripper, "current_action"):
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
-    if lazy:
-        _render_off(env)
     try:
         for _ in range(SETTLE_STEPS):
             obs, _, _, _ = env.step(NOOP)

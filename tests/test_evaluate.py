@@ -377,11 +377,15 @@ def test_holistic_episode_is_the_same_without_the_segmentation(tmp_path, monkeyp
         for reads in (False, True):
             policy.reads_masks = reads
             seg_read.clear()
+            before = env.layer_stats["reads"]
             out = ev.run_episode(env, policy, "libero_object", 0, init_state=0, seed=0, max_steps=40, track_ee=True)
-            runs.append((out, list(seg_read)))
-    (quiet, seen_q), (full, seen_f) = runs
+            runs.append((out, list(seg_read), env.layer_stats["reads"] - before))
+    (quiet, seen_q, reads_q), (full, seen_f, reads_f) = runs
     assert seen_q[0] and not any(seen_q[1:]) and len(seen_q) > 4  # the first frame only (perception's reset)
     assert all(seen_f) and len(seen_f) == len(seen_q)
+    # the env renders the frames the policy reads and nothing else (not the reset's own observation): one RGB
+    # image per frame, and a segmentation with the first (holistic) or with every one
+    assert reads_q == len(seen_q) + 1 and reads_f == 2 * len(seen_f)
     assert quiet["steps"] == full["steps"] == 40
     assert np.array_equal(quiet["ee"], full["ee"])  # every step's end-effector position, to the bit
     # a slot model reads the masks: its perception refuses a frame without them rather than read it as empty

@@ -64,10 +64,29 @@ def _timed(obj, name: str, acc: dict, key: str, record: list | None = None):
     return fn
 
 
+def _physics_alone(cfg, suite: str, task: int, init_state: int, actions: list[np.ndarray]) -> float:
+    """Seconds of the same episode's physics alone: a fresh env, cameras off, the same settle steps and actions."""
+    from oawam_lite import evaluate as ev
+
+    env = ev._make_env(suite, task, cfg, "none", 0, 0)
+    try:
+        env.reset(init_state=init_state)
+        env.sim.data.qacc_warmstart[:] = 0
+        ev._render_off(env)
+        t0 = time.perf_counter()
+        for _ in range(ev.SETTLE_STEPS):
+            env.step(ev.NOOP)
+        for a in actions:
+            env.step(a)
+        return time.perf_counter() - t0
+    finally:
+        env.close()
+
+
 def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mesh_grid_mm: int | None = None,
                     view_culling: bool = True, repeat: int = 1,
                     still_layers: bool = True, all_masks: bool = False,
-                    seg_from_rgb: bool = True) -> tuple[float, float, np.ndarray]:
+                    seg_from_rgb: bool = True, paired: list | None = None) -> tuple[float, float, np.ndarray]:
     """Profile one episode (printed); returns (episode wall, the same actions' physics alone) in seconds and
     the episode's actions.
     `view_culling=False` draws every geom in every render (`LiberoEnv.view_culling`; the same pixels);
@@ -77,7 +96,9 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     `seg_from_rgb=False` draws the moving arm again for the masks instead of reading it from the same frame's RGB
     depth (`sim.env.SPLIT_TRIANGLES`; the same masks).
     `repeat`: the episode and its physics replay each run that many times, each in a fresh env, and the fastest
-    of each counts (this host is shared: the minimum is the least disturbed run); the profile is the fastest run's."""
+    of each counts (this host is shared: the minimum is the least disturbed run); the profile is the fastest run's.
+    Each repetition's physics replay runs right after its episode; `paired` (a list) gets each repetition's
+    episode / its own replay, the ratio least moved by a drift of the host's speed between repetitions."""
     import torch
 
     from oawam_lite import evaluate as ev
@@ -94,6 +115,7 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     acc: dict[str, float] = {}
     actions: list[np.ndarray] = []
     runs = []  # (wall, profile, result, cull counts, actions, layer counts) per repetition
+    physics_runs: list[float] = []  # the physics alone of each repetition's actions, run right after it
     split = sim_env.SPLIT_TRIANGLES
     if not seg_from_rgb:
         sim_env.SPLIT_TRIANGLES = 1 << 62  # no instance is worth splitting off: the arm is drawn for the masks too
@@ -118,6 +140,8 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
                 runs.append((wall, dict(acc), r, dict(env.cull_stats), list(actions), layers))
             finally:
                 env.close()
+            # right after it, its physics alone: a drift of the host's speed then touches both alike
+            physics_runs.append(_physics_alone(policy.cfg, suite, task, init_state, actions))
     finally:
         ev._render_now = render
         policy.reads_masks = reads_masks
@@ -125,23 +149,10 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     wall, acc, r, cull, actions, layers = min(runs, key=lambda x: x[0])
     if len({x[2]["steps"] for x in runs}) > 1:
         print(f"  note: the repetitions ran {[x[2]['steps'] for x in runs]} steps (each in a fresh env)")
-    # the same episode's physics alone: a fresh env, cameras off, the same settle steps and actions
-    physics_runs = []
-    for _ in range(max(1, repeat)):
-        env = ev._make_env(suite, task, policy.cfg, "none", 0, 0)
-        try:
-            env.reset(init_state=init_state)
-            env.sim.data.qacc_warmstart[:] = 0
-            ev._render_off(env)
-            t0 = time.perf_counter()
-            for _ in range(ev.SETTLE_STEPS):
-                env.step(ev.NOOP)
-            for a in actions:
-                env.step(a)
-            physics_runs.append(time.perf_counter() - t0)
-        finally:
-            env.close()
     physics = min(physics_runs)
+    pairs = [x[0] / p for x, p in zip(runs, physics_runs, strict=True)]
+    if paired is not None:
+        paired.extend(pairs)
     model = acc.pop("query") - acc.get("perception (VQ tokens, masks, slot features)", 0.0)
     acc["model (sequence build, trunk, Euler head)"] = model
     acc.pop("select")
@@ -166,7 +177,8 @@ def episode_profile(checkpoint: str, suite: str, task: int, init_state: int, mes
     each = "" if len(runs) == 1 else (f" (fastest of {len(runs)}: episodes {', '.join(f'{x[0]:.2f}' for x in runs)}; "
                                       f"physics {', '.join(f'{x:.2f}' for x in physics_runs)})")
     print(f"episode wall {wall:.2f} s; the same episode's physics alone {physics:.2f} s; "
-          f"ratio episode / physics-only: {wall / physics:.2f}x{each}")
+          f"ratio episode / physics-only: {wall / physics:.2f}x{each}"
+          + (f"; each episode over its own replay: {', '.join(f'{x:.2f}x' for x in pairs)}" if len(pairs) > 1 else ""))
     return wall, physics, np.stack(actions)
 
 
@@ -175,16 +187,20 @@ def _across_tasks(checkpoint: str, suite: str, tasks: list[int], init_state: int
     each profiled as `episode_profile` does; then one line per episode and the median and largest ratio."""
     rows = []
     for task in tasks:
-        wall, physics, acts = episode_profile(checkpoint, suite, task, init_state, repeat=repeat)
-        rows.append((task, len(acts), wall, physics))
-    print(f"\n{checkpoint}, {suite}, init state {init_state}, the fastest of {max(1, repeat)} each:")
-    print("  task  steps  episode s  physics s  ratio")
-    for task, steps, wall, physics in rows:
-        print(f"  {task:4d}  {steps:5d}  {wall:9.2f}  {physics:9.2f}  {wall / physics:4.2f}x")
-    ratios = np.array([w / p for _, _, w, p in rows])
-    total = sum(w for *_, w, _ in rows) / sum(p for *_, p in rows)
+        paired: list[float] = []
+        wall, physics, acts = episode_profile(checkpoint, suite, task, init_state, repeat=repeat, paired=paired)
+        rows.append((task, len(acts), wall, physics, float(np.median(paired))))
+    print(f"\n{checkpoint}, {suite}, init state {init_state}, the fastest of {max(1, repeat)} each "
+          f"(and the median of each repetition over its own replay, run right after it):")
+    print("  task  steps  episode s  physics s  ratio  paired")
+    for task, steps, wall, physics, pair in rows:
+        print(f"  {task:4d}  {steps:5d}  {wall:9.2f}  {physics:9.2f}  {wall / physics:4.2f}x  {pair:5.2f}x")
+    ratios = np.array([w / p for _, _, w, p, _ in rows])
+    pairs = np.array([x[4] for x in rows])
+    total = sum(x[2] for x in rows) / sum(x[3] for x in rows)
     print(f"ratio episode / physics-only: median {np.median(ratios):.2f}x, largest {ratios.max():.2f}x "
-          f"(task {rows[int(ratios.argmax())][0]}), all {len(rows)} episodes' walls over their physics {total:.2f}x")
+          f"(task {rows[int(ratios.argmax())][0]}), all {len(rows)} episodes' walls over their physics {total:.2f}x; "
+          f"paired: median {np.median(pairs):.2f}x, largest {pairs.max():.2f}x (task {rows[int(pairs.argmax())][0]})")
 
 
 def main() -> None:

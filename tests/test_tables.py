@@ -652,8 +652,8 @@ def test_roles_four_suites_compares_the_same_episodes_and_splits_the_changed_tas
     append_rows(four / "eval_V0_libero_goal.csv",
                 _goal_rows(bddl, 3, 10, range(10)) + _goal_rows(bddl, 4, 5, range(10)) + _goal_rows(bddl, 5, 6, range(10)),
                 COLS)
-    # the retrained model: task 3 (roles changed) 2 of 10, task 4 (unchanged) 5 of 10, and one episode the BDDL
-    # model never ran (init 10, solved), which the comparison must leave out
+    # the BDDL model: task 3 (roles changed) 10 of 10, tasks 4 and 5 (unchanged) 5 and 6 of 10; the retrained model:
+    # 2, 5 and 2 of 10, and one episode the BDDL model never ran (init 10, solved), which the comparison must leave out
     append_rows(four / NONPRIV_FOLDER / "eval_V0_roles_from-instruction_libero_goal.csv",
                 _goal_rows(instr, 3, 2, range(10)) + _goal_rows(instr, 4, 5, range(10))
                 + _goal_rows(instr, 4, 1, [10]) + _goal_rows(instr, 5, 2, range(10)), COLS)
@@ -671,7 +671,7 @@ def test_roles_four_suites_compares_the_same_episodes_and_splits_the_changed_tas
     assert f"| the tasks the switch changes, pooled | {Rate(10, 10)} | {Rate(2, 10)} |" in text
     assert f"| the other tasks (the same inputs: only the retrained model differs) | {Rate(11, 20)} | {Rate(7, 20)} | +20.0" in text
     assert f"| the other tasks of libero_goal | {Rate(11, 20)} | {Rate(7, 20)} |" in text
-    assert f"| all episodes both ran | {Rate(21, 30)} | {Rate(7 + 2, 30)} |" in text  # init 10 left out
+    assert f"| all episodes both ran | {Rate(21, 30)} | {Rate(9, 30)} |" in text  # init 10 left out
     assert "libero_goal task 4 |" not in text  # an unchanged task has no row of its own
     # what a retraining alone changes (tasks 4 and 5: +0 and +40 points) against the changed task's +80
     assert "on the 2 tasks whose inputs are the same (n = 10 episodes each" in text

@@ -121,7 +121,9 @@ def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, 
     kept as out['intervention']. `stop_on_success=False` runs all `max_steps` steps (equal-length trajectories
     for the swap comparison). `lazy_render`: render the cameras only on the steps whose frames the policy will
     read (`policy.needs_frame`: the T frames before each query), which cuts the simulator's cost ~4x at T=4,
-    chunk 16; the physics, the success check and the policy's inputs are the same as with rendering on. A policy
+    chunk 16; the physics and the success check are the same as with rendering on. A lazy frame is rendered at the
+    end of its step, where robosuite's own camera observable (the demonstrations' frames) samples the scene 2 of
+    the step's 25 substeps earlier (4 ms; docs/evaluation.md, "When a frame is taken"). A policy
     that reads no masks after its first frame (the holistic baseline: `policy.reads_masks` False) gets the first
     frame with its segmentation (perception's reset reads the scene from it) and the later ones without.
     """

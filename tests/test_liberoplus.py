@@ -113,6 +113,33 @@ def test_a_camera_variant_builds_and_steps(root):
         lp.make_env(lp.variants(axis="light", tasks=[0], root=root)[0], get_config("lite"))
 
 
+def test_a_noise_variant_frame_does_not_depend_on_the_frames_rendered_before_it(root):
+    """LIBERO-plus's sensor noise on a frame is drawn from the frame's step, so an episode rendered lazily (only the
+    frames a query reads) gives the policy the frames that one rendered on every step gives it."""
+    from oawam_lite import evaluate as ev
+    from oawam_lite.config import get_config
+
+    v = next(v for v in lp.variants(axis="noise", tasks=[0, 1], root=root) if v.params["type"] == "glass_blur")
+    env = lp.make_env(v, get_config("lite"), wrist=False)
+    try:
+        frames = []
+        for every_step in (True, False):  # frames rendered after every step, or after the last one only
+            ev._render_off(env)
+            env.reset(init_state=lp.init_states(v)[0])
+            env.sim.data.qacc_warmstart[:] = 0
+            for t in range(3):
+                env.step(ev.NOOP)
+                if every_step or t == 2:
+                    obs = ev._render_now(env)
+            frames.append(obs["agentview_rgb"])
+        noisy = ev._render_now(env)["agentview_rgb"]
+        env.obs_transforms.clear()
+        assert np.array_equal(frames[0], frames[1])  # the same noise on the same frame
+        assert not np.array_equal(noisy, ev._render_now(env)["agentview_rgb"])  # and it is noise
+    finally:
+        env.close()
+
+
 @pytest.mark.sim
 def test_reproduction_of_a_refused_paraphrase_is_its_failed_0_step_row(root):
     """`make report`'s re-run of a shipped LIBERO-plus language row whose paraphrase the lite parser refuses gives

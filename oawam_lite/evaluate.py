@@ -130,18 +130,18 @@ def run_episode(env, policy, suite: str, task: int, init_state: int, seed: int, 
     lazy = lazy_render and not record and env.cameras
     masks = bool(getattr(policy, "reads_masks", True))
     seed_everything(seed)
-    if lazy:  # the reset's own observation is not read (the settle steps follow): it renders nothing
-        _render_off(env)
-    obs = env.reset(init_state=init_state)
-    # MuJoCo warm-starts its solver from the previous step's accelerations, which survive a reset inside the
-    # same model: clear them so an episode does not depend on the one run before it in this env
-    env.sim.data.qacc_warmstart[:] = 0
-    # robosuite's gripper model keeps its last command (`current_action`) across resets, so an episode would
-    # start from the previous episode's final gripper command: put it back to its state at construction
-    for robot in env.raw.robots:
-        if hasattr(robot.gripper, "current_action"):
-            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
-    try:
+    try:  # (a reset that raises, e.g. an init state out of range, leaves the cameras as they were: `finally`)
+        if lazy:  # the reset's own observation is not read (the settle steps follow): it renders nothing
+            _render_off(env)
+        obs = env.reset(init_state=init_state)
+        # MuJoCo warm-starts its solver from the previous step's accelerations, which survive a reset inside the
+        # same model: clear them so an episode does not depend on the one run before it in this env
+        env.sim.data.qacc_warmstart[:] = 0
+        # robosuite's gripper model keeps its last command (`current_action`) across resets, so an episode would
+        # start from the previous episode's final gripper command: put it back to its state at construction
+        for robot in env.raw.robots:
+            if hasattr(robot.gripper, "current_action"):
+                robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         for _ in range(SETTLE_STEPS):
             obs, _, _, _ = env.step(NOOP)
         if lazy:

@@ -557,7 +557,8 @@ def make_env(v: Variant, cfg, seed: int = 0, check_assets: bool = True, **env_kw
     camera: the agentview's model pose; robot: the arm's `init_qpos` (every reset puts the arm there and builds
     the controller with it, and LIBERO-plus's protocol then sets the init state: see docs/evaluation.md);
     language / layout: built from the variant's BDDL; noise: an obs transform on `agentview_rgb` (each frame's
-    drawn from `seed`, the variant and the env's step count). A variant whose assets are missing raises LiberoPlusMissing naming them."""
+    drawn from `seed`, the variant and the env's step count). A variant whose assets are missing raises
+    LiberoPlusMissing naming them."""
     if check_assets:
         miss = missing_assets(v)
         if miss:
@@ -583,11 +584,11 @@ def make_env(v: Variant, cfg, seed: int = 0, check_assets: bool = True, **env_kw
         elif v.axis == "noise":
             k = int(v.params["noise"])
 
-            def tf(obs, k=k, key=(int(seed), v.lp_id, k)):
+            def tf(obs, k=k, seed=int(seed), lp_id=v.lp_id):
                 # each frame's noise is drawn from (seed, variant, noise, the env's step): the same frame gets the
                 # same noise whichever earlier frames were rendered (lazy rendering, a reset's own observation)
                 if "agentview_rgb" in obs:
-                    rng = np.random.default_rng([*key, env.steps])
+                    rng = np.random.default_rng([seed, lp_id, k, env.steps])
                     obs = dict(obs, agentview_rgb=corrupt(obs["agentview_rgb"], k, rng))
                 return obs
 
